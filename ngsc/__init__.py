@@ -1,0 +1,80 @@
+"""Natural Gradient Shared Control (Oh, Wu, Toussaint, Mainprice, RO-MAN 2020).
+
+Pure algorithm code: arrays in, arrays out, parameters in frozen dataclasses,
+randomness from an explicit `numpy.random.Generator`. No files, GUI or database.
+"""
+
+from ngsc.beliefs import BeliefParams, check_beliefs, confidence, predict_beliefs
+from ngsc.controllers import (
+    CONTROLLERS,
+    AvoidanceParams,
+    BlendingParams,
+    ControllerParams,
+    ControlOutput,
+    StepContext,
+    arbitration,
+    make_controller,
+)
+from ngsc.errors import (
+    Error,
+    InvalidBeliefsError,
+    InvalidEnvironmentError,
+    InvalidParameterError,
+    InvalidStateError,
+    UnknownControllerError,
+)
+from ngsc.fisher import FisherParams, compute_fisher
+from ngsc.geometry import (
+    STUDY_ENVIRONMENTS,
+    TABLE_WORKSPACE,
+    Cylinder,
+    Environment,
+    EnvironmentRules,
+    Pose,
+    SamplerParams,
+    Workspace,
+    sample_environment,
+    signed_distance,
+    signed_distance_gradient,
+)
+from ngsc.policy import AnalyticExpert, ExpertParams, RobotPolicy, make_states
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CONTROLLERS",
+    "STUDY_ENVIRONMENTS",
+    "TABLE_WORKSPACE",
+    "AnalyticExpert",
+    "AvoidanceParams",
+    "BeliefParams",
+    "BlendingParams",
+    "ControlOutput",
+    "ControllerParams",
+    "Cylinder",
+    "Environment",
+    "EnvironmentRules",
+    "Error",
+    "ExpertParams",
+    "FisherParams",
+    "InvalidBeliefsError",
+    "InvalidEnvironmentError",
+    "InvalidParameterError",
+    "InvalidStateError",
+    "Pose",
+    "RobotPolicy",
+    "SamplerParams",
+    "StepContext",
+    "UnknownControllerError",
+    "Workspace",
+    "arbitration",
+    "check_beliefs",
+    "compute_fisher",
+    "confidence",
+    "make_controller",
+    "make_states",
+    "predict_beliefs",
+    "sample_environment",
+    "signed_distance",
+    "signed_distance_gradient",
+]

@@ -1,0 +1,335 @@
+"""Algorithm 1 (NG) and the study's baselines (DC, LB, OA) behind one interface.
+
+A controller turns the user's command ``a_h = [vx, vy, omega]`` (m/s, m/s,
+rad/s) at gripper pose ``[x, y, phi]`` into the executed command ``u`` of the
+same form, and reports its internals (``F_inv``, ``alpha``, beliefs, the
+robot action) for logging. Build one by name with `make_controller`.
+
+Every controller leaves the speed to the user (paper, Section VII): the
+planar part of ``u`` is never longer than that of ``a_h``, and the yaw rate
+is never faster than the user's. Yaw is passed through unchanged by DC, NG
+and OA (see `ngsc.fisher` for why F covers position only); LB blends it like
+the velocity.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ngsc.beliefs import BeliefParams, check_beliefs, confidence, predict_beliefs
+from ngsc.errors import InvalidParameterError, InvalidStateError, UnknownControllerError
+from ngsc.fisher import FisherParams, FisherPlan, compute_fisher
+from ngsc.geometry import Cylinder, signed_distance, signed_distance_gradient
+from ngsc.policy import ROTATION, VELOCITY, AnalyticExpert, RobotPolicy, make_states
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class BlendingParams:
+    """LB's timid arbitration: ``alpha = alpha_max * clip((c - c_0) / (1 - c_0), 0, 1)``.
+
+    ``c`` is the confidence of the goal prediction (`ngsc.beliefs.confidence`).
+    Dragan & Srinivasa's timid mode gives the robot little say until the
+    prediction is confident, and caps it below full autonomy.
+    """
+
+    confidence_threshold: float = 0.3
+    alpha_max: float = 0.7
+    #: yaw error (rad) at which LB's robot yaw rate reaches the user's yaw speed
+    yaw_saturation_rad: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.confidence_threshold < 1.0:
+            raise InvalidParameterError(
+                f"confidence_threshold must be in [0, 1), got {self.confidence_threshold}"
+            )
+        if not 0.0 <= self.alpha_max <= 1.0:
+            raise InvalidParameterError(f"alpha_max must be in [0, 1], got {self.alpha_max}")
+        if not self.yaw_saturation_rad > 0:
+            raise InvalidParameterError(
+                f"yaw_saturation_rad must be > 0, got {self.yaw_saturation_rad}"
+            )
+
+
+def arbitration(c: float, params: BlendingParams) -> float:
+    """LB's alpha for confidence ``c`` (see `BlendingParams`)."""
+    ramp = (c - params.confidence_threshold) / (1.0 - params.confidence_threshold)
+    return params.alpha_max * min(max(ramp, 0.0), 1.0)
+
+
+@dataclass(frozen=True)
+class AvoidanceParams:
+    """OA: within ``margin_m`` of the obstacle surface, the toward component shrinks.
+
+    The attenuation is ``max_attenuation * clip(1 - d / margin_m, 0, 1)``.
+    """
+
+    margin_m: float = 0.06
+    max_attenuation: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.margin_m > 0:
+            raise InvalidParameterError(f"margin_m must be > 0, got {self.margin_m}")
+        if not 0.0 <= self.max_attenuation <= 1.0:
+            raise InvalidParameterError(
+                f"max_attenuation must be in [0, 1], got {self.max_attenuation}"
+            )
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """All controller parameters; the protocol file carries them."""
+
+    fisher: FisherParams = FisherParams()
+    beliefs: BeliefParams = BeliefParams()
+    blending: BlendingParams = BlendingParams()
+    avoidance: AvoidanceParams = AvoidanceParams()
+
+
+@dataclass(frozen=True)
+class StepContext:
+    """What a controller knows of the scene at one step.
+
+    ``goals`` (G, 2): the pick phase's objects, or the place position alone in
+    the place phase. ``start_xy``: where the current phase began (the MaxEnt
+    predictor's S).
+    """
+
+    goals: FloatArray
+    obstacle: Cylinder
+    start_xy: FloatArray
+
+    def __post_init__(self) -> None:
+        goals = np.asarray(self.goals, dtype=float)
+        if goals.ndim != 2 or goals.shape[1] != 2 or goals.shape[0] < 1:
+            raise InvalidStateError(f"goals must have shape (G >= 1, 2), got {goals.shape}")
+        if not np.all(np.isfinite(goals)):
+            raise InvalidStateError(f"goals must be finite, got {goals.tolist()}")
+        start = _check_vector(self.start_xy, 2, "start_xy")
+        object.__setattr__(self, "goals", goals)
+        object.__setattr__(self, "start_xy", start)
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """The executed command with the internals that produced it."""
+
+    #: executed command [vx, vy, omega]
+    command: FloatArray
+    #: the user's command as given
+    user_command: FloatArray
+    #: the planar map u_xy = F_inv a_h_xy (identity where a method does not assist)
+    F_inv: FloatArray
+    #: blending weight of the robot action (LB); 0 for the others
+    alpha: float
+    #: beliefs over the goals
+    beliefs: FloatArray
+    #: the robot policy's action toward the most likely goal, or None (DC, OA)
+    robot_action: FloatArray | None = None
+    #: extra per-method values worth logging (all floats)
+    extras: dict[str, float] = field(default_factory=dict)
+
+
+def _check_vector(value: ArrayLike, n: int, name: str) -> FloatArray:
+    v = np.asarray(value, dtype=float)
+    if v.shape != (n,):
+        raise InvalidStateError(f"{name} must have shape ({n},), got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise InvalidStateError(f"{name} must be finite, got {v.tolist()}")
+    return v
+
+
+def _wrap_angle(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class Controller(ABC):
+    """One control method. `step` validates its input, then calls `_step`."""
+
+    name: ClassVar[str]
+
+    def __init__(
+        self,
+        params: ControllerParams = ControllerParams(),
+        policy: RobotPolicy | None = None,
+        seed: int = 0,
+    ) -> None:
+        if seed < 0:
+            raise InvalidParameterError(f"seed must be >= 0, got {seed}")
+        self.params = params
+        self.policy: RobotPolicy = policy if policy is not None else AnalyticExpert()
+        self.seed = seed
+
+    def step(
+        self,
+        pose: ArrayLike,
+        user_command: ArrayLike,
+        context: StepContext,
+        beliefs: ArrayLike | None = None,
+    ) -> ControlOutput:
+        """The executed command for the user's command at ``pose``.
+
+        ``beliefs`` overrides the goal prediction (it must sum to 1 over the
+        context's goals).
+        """
+        pose_v = _check_vector(pose, 3, "pose")
+        a_h = _check_vector(user_command, 3, "user_command")
+        if beliefs is None:
+            b = predict_beliefs(pose_v[:2], context.start_xy, context.goals, self.params.beliefs)
+        else:
+            b = check_beliefs(beliefs, context.goals.shape[0])
+        out = self._step(pose_v, a_h, context, b)
+        if not np.all(np.isfinite(out.command)):
+            raise InvalidStateError(
+                f"{self.name} produced a non-finite command {out.command.tolist()} at pose"
+                f" {pose_v.tolist()} for user command {a_h.tolist()}"
+            )
+        return out
+
+    @abstractmethod
+    def _step(
+        self, pose: FloatArray, a_h: FloatArray, context: StepContext, beliefs: FloatArray
+    ) -> ControlOutput: ...
+
+
+class DirectControl(Controller):
+    """DC: u = a_h."""
+
+    name = "DC"
+
+    def _step(
+        self, pose: FloatArray, a_h: FloatArray, context: StepContext, beliefs: FloatArray
+    ) -> ControlOutput:
+        return ControlOutput(a_h.copy(), a_h, np.eye(2), 0.0, beliefs)
+
+
+class NaturalGradient(Controller):
+    """NG, Algorithm 1: ``F^-1 = sum_g b_g F_g^-1``, ``u = F^-1 a_h`` (Eq. 5).
+
+    F_g comes from `ngsc.fisher.compute_fisher` (Algorithm 2) for every goal in
+    one batched policy call; ``F_inv`` is scaled so its eigenvalues lie in
+    (0, 1] (see `ngsc.fisher`). The sample offsets are drawn once from the
+    seed, so the controller is deterministic.
+    """
+
+    name = "NG"
+
+    def __init__(
+        self,
+        params: ControllerParams = ControllerParams(),
+        policy: RobotPolicy | None = None,
+        seed: int = 0,
+    ) -> None:
+        super().__init__(params, policy, seed)
+        self.plan = FisherPlan.sample(params.fisher, np.random.default_rng(seed))
+
+    def _step(
+        self, pose: FloatArray, a_h: FloatArray, context: StepContext, beliefs: FloatArray
+    ) -> ControlOutput:
+        fisher = compute_fisher(
+            pose[:2],
+            float(pose[2]),
+            context.obstacle,
+            context.goals,
+            self.policy,
+            self.plan,
+        )
+        f_inv = np.tensordot(beliefs, fisher.F_inv, axes=1)
+        u = np.empty(3)
+        u[:2] = f_inv @ a_h[:2]
+        u[2] = a_h[2]
+        best = int(np.argmax(beliefs))
+        return ControlOutput(u, a_h, f_inv, 0.0, beliefs, fisher.robot_actions[best])
+
+
+class LinearBlending(Controller):
+    """LB (Dragan & Srinivasa 2013, timid): ``u = alpha a_r + (1 - alpha) a_h``.
+
+    ``a_r`` is the robot policy's action toward the most likely goal, at the
+    user's speed; the blend is rescaled to the user's speed, so only its
+    direction comes from the arbitration. The yaw rate blends the user's with
+    a robot yaw rate toward the policy's rotation target, at most the
+    user's yaw speed.
+    """
+
+    name = "LB"
+
+    def _step(
+        self, pose: FloatArray, a_h: FloatArray, context: StepContext, beliefs: FloatArray
+    ) -> ControlOutput:
+        best = int(np.argmax(beliefs))
+        state = make_states(pose[None, :2], pose[2], context.obstacle.center, context.goals[best])
+        a_r = np.asarray(self.policy.actions(state), dtype=float)[0]
+        alpha = arbitration(confidence(beliefs), self.params.blending)
+        speed = float(np.hypot(a_h[0], a_h[1]))
+        blend = alpha * speed * a_r[VELOCITY] + (1.0 - alpha) * a_h[:2]
+        norm = float(np.hypot(blend[0], blend[1]))
+        u = np.zeros(3)
+        if norm > 1e-12:
+            u[:2] = blend * (speed / norm)
+        target_yaw = math.atan2(a_r[ROTATION][1], a_r[ROTATION][0])
+        yaw_error = _wrap_angle(target_yaw - float(pose[2]))
+        sat = self.params.blending.yaw_saturation_rad
+        omega_r = abs(float(a_h[2])) * max(-1.0, min(1.0, yaw_error / sat))
+        u[2] = alpha * omega_r + (1.0 - alpha) * a_h[2]
+        return ControlOutput(u, a_h, np.eye(2), alpha, beliefs, a_r)
+
+
+class ObstacleAvoidance(Controller):
+    """OA: minimal assistance from the obstacle's signed distance field alone.
+
+    Within ``margin_m`` of the obstacle surface, when the user's command has a
+    component toward the obstacle, that component is scaled by ``1 - w``
+    with ``w = max_attenuation * clip(1 - d / margin_m, 0, 1)``; the
+    tangential component and any motion away are left alone. In the F^-1
+    form of the paper's Fig. 4c this is ``F_inv = I - w n n^T`` (n the
+    outward normal) applied to commands toward the obstacle. It is one-sided
+    on purpose: the symmetric ellipse would also slow a user who backs away,
+    leaving the gripper closer to the pole than the user asked for.
+    """
+
+    name = "OA"
+
+    def _step(
+        self, pose: FloatArray, a_h: FloatArray, context: StepContext, beliefs: FloatArray
+    ) -> ControlOutput:
+        prm = self.params.avoidance
+        p = pose[:2]
+        d = float(signed_distance(p, context.obstacle))
+        n = signed_distance_gradient(p, context.obstacle)
+        w = prm.max_attenuation * min(max(1.0 - d / prm.margin_m, 0.0), 1.0)
+        f_inv = np.eye(2)
+        if w > 0.0 and float(n @ a_h[:2]) < 0.0:
+            f_inv = f_inv - w * np.outer(n, n)
+        u = np.empty(3)
+        u[:2] = f_inv @ a_h[:2]
+        u[2] = a_h[2]
+        return ControlOutput(u, a_h, f_inv, 0.0, beliefs, extras={"attenuation": w})
+
+
+CONTROLLERS: dict[str, type[Controller]] = {
+    cls.name: cls for cls in (DirectControl, NaturalGradient, LinearBlending, ObstacleAvoidance)
+}
+
+
+def make_controller(
+    name: str,
+    params: ControllerParams = ControllerParams(),
+    policy: RobotPolicy | None = None,
+    seed: int = 0,
+) -> Controller:
+    """The controller called ``name`` (one of DC, NG, LB, OA)."""
+    try:
+        cls = CONTROLLERS[name]
+    except KeyError:
+        raise UnknownControllerError(
+            f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}"
+        ) from None
+    return cls(params, policy, seed)

@@ -1,0 +1,325 @@
+"""Algorithm 2, ComputeFisher: the metric F_g(s_t) from a locally weighted regression.
+
+For each goal g (paper, Section IV-C and VI-B):
+
+1. sample N positions around the gripper position ``p_t`` (the other state
+   components, heading, obstacle and goal, are those of ``s_t``);
+2. infer the robot actions there in one batched policy call (all goals at once);
+3. fit a locally weighted linear regression (LWR) of the velocity part of the
+   action on position, with a Gaussian kernel, augmented near the obstacle by
+   repulsion points from its signed distance field;
+4. query the LWR model at ``p_t`` and take its Jacobian H by central finite
+   differences (each query point gets its own weighted fit, as LWR does);
+5. ``F_g = (H + H^T) / 2``, then made SPD.
+
+Decisions the paper leaves open, and why:
+
+- **Which coordinates.** F is 2 x 2 over the planar position. The action's
+  rotation target is not a gradient over position in the same units, and the
+  paper's ellipse fields (Figs. 4 and 6) are drawn in position space, so yaw
+  is not part of F: controllers pass the user's yaw rate through.
+- **Making F SPD.** A sink (goal) or source (obstacle) gives a symmetric
+  Jacobian with negative or positive eigenvalues, so each eigenvalue is
+  replaced by ``max(|lambda|, eigen_floor)``. The floor (1/m) sets how far
+  the assistance reaches: a unit-velocity field toward a goal at distance r
+  has eigenvalues 0 and -1/r, so the user keeps full authority across the
+  goal direction from ``r = 1 / eigen_floor`` on.
+- **Scale.** Eq. (5) lets the step size absorb the proportionality constant.
+  We absorb ``eigen_floor`` into it: the returned ``F_inv`` is
+  ``eigen_floor * F^-1``, whose eigenvalues lie in (0, 1]. So u = F_inv a^H
+  is never faster than a^H and never points against it, and where the field
+  is locally uniform (H = 0) ``F_inv`` is the identity and u = a^H.
+- **Sampling.** The N sample offsets are drawn once (from the controller's
+  seeded generator) and reused at every step, so F varies smoothly along a
+  trajectory instead of jittering with fresh samples; their spread is
+  ``sample_std_m``.
+- **Augmentation.** Every sample within ``augment_margin_m`` of the obstacle
+  surface gets a twin at the same position whose action is the outward
+  normal (the signed distance gradient) times ``augment_gain``, with weight
+  ``(1 - d / augment_margin_m)^2`` relative to the policy's point there. The
+  weight vanishes at the margin with zero slope, so the LWR field (and F) is
+  continuous, and it grows toward the surface, which makes the fitted field
+  a source whose steep normal derivative attenuates motion along the
+  obstacle's normal.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ngsc.errors import InvalidParameterError
+from ngsc.geometry import Cylinder
+from ngsc.policy import GOAL, GRIPPER, OBSTACLE, STATE_DIM, VELOCITY, RobotPolicy
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FisherParams:
+    """Parameters of ComputeFisher (Algorithm 2); distances in metres."""
+
+    #: number of sampled states N per goal
+    n_samples: int = 48
+    #: standard deviation of the sampled positions around p_t
+    sample_std_m: float = 0.025
+    #: Gaussian kernel bandwidth of the LWR weights, exp(-|x - q|^2 / (2 h^2))
+    bandwidth_m: float = 0.025
+    #: central finite-difference step for the Jacobian of the LWR model
+    fd_step_m: float = 0.005
+    #: floor on |eigenvalues| of F (1/m); sets how far assistance reaches
+    eigen_floor_per_m: float = 4.0
+    #: add signed-distance repulsion points near the obstacle
+    augment: bool = True
+    augment_margin_m: float = 0.07
+    augment_gain: float = 2.0
+    #: Tikhonov term of the weighted normal equations (numerical safety only)
+    ridge: float = 1e-10
+
+    def __post_init__(self) -> None:
+        if self.n_samples < 3:
+            raise InvalidParameterError(
+                f"n_samples must be >= 3 for a planar linear fit, got {self.n_samples}"
+            )
+        for name in (
+            "sample_std_m",
+            "bandwidth_m",
+            "fd_step_m",
+            "eigen_floor_per_m",
+            "augment_margin_m",
+        ):
+            if not getattr(self, name) > 0:
+                raise InvalidParameterError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.augment_gain < 0 or self.ridge < 0:
+            raise InvalidParameterError(
+                f"augment_gain and ridge must be >= 0, got {self.augment_gain}, {self.ridge}"
+            )
+
+
+def sample_offsets(params: FisherParams, rng: np.random.Generator) -> FloatArray:
+    """The N sample offsets (N, 2) around p_t, Gaussian with ``sample_std_m``."""
+    return rng.normal(0.0, params.sample_std_m, size=(params.n_samples, 2))
+
+
+_STENCIL = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=float)
+
+
+def fd_queries(position: FloatArray, step_m: float) -> FloatArray:
+    """Query points (5, 2): p, p + h e_x, p - h e_x, p + h e_y, p - h e_y."""
+    out: FloatArray = position + _STENCIL * step_m
+    return out
+
+
+def lwr_smoother(diff: FloatArray, weights: FloatArray, ridge: float = 1e-10) -> FloatArray:
+    """The LWR smoother rows S (Q, M): the local linear fit at query q predicts ``S[q] @ y``.
+
+    ``diff`` (Q, M, 2) holds the data positions relative to each query point,
+    ``weights`` (Q, M) the weight of each data point in each query's fit. The
+    fit is ``y ~ beta_0 + B (x - q)`` by weighted least squares, and
+    ``beta_0 = e_0^T (X^T W X)^-1 X^T W y``.
+    """
+    design = np.empty((*diff.shape[:2], 3))  # (Q, M, 3): [1, dx, dy]
+    design[..., 0] = 1.0
+    design[..., 1:] = diff
+    weighted_t = np.swapaxes(design * weights[:, :, None], 1, 2)  # (Q, 3, M)
+    a = weighted_t @ design + ridge * np.eye(3)
+    # The first row of the inverse of the symmetric 3 x 3 normal matrix is its
+    # first cofactor row over the determinant; written out because a batched
+    # LAPACK solve of five 3 x 3 systems costs more than the rest of the fit.
+    c0 = a[:, 1, 1] * a[:, 2, 2] - a[:, 1, 2] ** 2
+    c1 = a[:, 0, 2] * a[:, 1, 2] - a[:, 0, 1] * a[:, 2, 2]
+    c2 = a[:, 0, 1] * a[:, 1, 2] - a[:, 0, 2] * a[:, 1, 1]
+    det = a[:, 0, 0] * c0 + a[:, 0, 1] * c1 + a[:, 0, 2] * c2
+    first_row = np.stack([c0, c1, c2], axis=1) / det[:, None]  # (Q, 3)
+    out: FloatArray = (first_row[:, None, :] @ weighted_t)[:, 0, :]
+    return out
+
+
+def gaussian_kernel(diff: FloatArray, bandwidth_m: float) -> FloatArray:
+    """LWR weights ``exp(-|x - q|^2 / (2 h^2))`` for relative positions (..., 2)."""
+    out: FloatArray = np.exp(-(diff[..., 0] ** 2 + diff[..., 1] ** 2) / (2.0 * bandwidth_m**2))
+    return out
+
+
+def lwr_predict(
+    x: FloatArray,
+    y: FloatArray,
+    queries: FloatArray,
+    bandwidth_m: float,
+    point_weights: FloatArray | None = None,
+    ridge: float = 1e-10,
+) -> FloatArray:
+    """LWR predictions at each query point, shape (G, Q, D).
+
+    ``x`` (M, 2) are the data positions, ``y`` (G, M, D) the targets of G
+    fields that share those positions, ``queries`` (Q, 2). Each query point q
+    gets its own weighted linear fit (see `lwr_smoother`) with Gaussian
+    weights times ``point_weights``. The weights depend on q only, so the
+    smoother is computed once and shared by all G fields.
+    """
+    diff = x[None, :, :] - queries[:, None, :]  # (Q, M, 2)
+    w = gaussian_kernel(diff, bandwidth_m)
+    if point_weights is not None:
+        w = w * point_weights
+    out: FloatArray = lwr_smoother(diff, w, ridge) @ y
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class FisherPlan:
+    """The fixed part of ComputeFisher for one set of sample offsets.
+
+    The samples and the finite-difference queries both move with p_t, so
+    their relative positions, the kernel weights and (away from the
+    obstacle, where no point is augmented) the LWR smoother are the same at
+    every step; they are computed once here.
+    """
+
+    params: FisherParams
+    #: sample offsets (N, 2) around p_t
+    offsets: FloatArray
+    #: sample positions relative to each query point, (5, N, 2)
+    diff: FloatArray
+    #: Gaussian kernel weights, (5, N)
+    kernel: FloatArray
+    #: LWR smoother without augmentation, (5, N)
+    smoother: FloatArray
+
+    @classmethod
+    def build(cls, params: FisherParams, offsets: FloatArray) -> FisherPlan:
+        """The plan for ``offsets`` (N, 2), e.g. from `sample_offsets`."""
+        offsets = np.asarray(offsets, dtype=float)
+        if offsets.ndim != 2 or offsets.shape[1] != 2 or offsets.shape[0] < 3:
+            raise InvalidParameterError(f"offsets must have shape (N >= 3, 2), got {offsets.shape}")
+        diff = offsets[None, :, :] - (_STENCIL * params.fd_step_m)[:, None, :]
+        kernel = gaussian_kernel(diff, params.bandwidth_m)
+        return cls(params, offsets, diff, kernel, lwr_smoother(diff, kernel, params.ridge))
+
+    @classmethod
+    def sample(cls, params: FisherParams, rng: np.random.Generator) -> FisherPlan:
+        """A plan with N offsets drawn from ``rng`` (`sample_offsets`)."""
+        return cls.build(params, sample_offsets(params, rng))
+
+
+def make_spd(sym: FloatArray, floor: float) -> tuple[FloatArray, FloatArray]:
+    """``(F_spd, F_inv_scaled)`` for symmetric matrices (..., 2, 2).
+
+    ``F_spd`` has eigenvalues ``max(|lambda|, floor)``; ``F_inv_scaled`` is
+    ``floor * F_spd^-1``, with eigenvalues ``floor / max(|lambda|, floor)`` in (0, 1].
+    The 2 x 2 eigen-decomposition is written in closed form on Python floats:
+    for the handful of goals of an NG step, a batched LAPACK call (or even
+    vectorised numpy) costs several times more than the arithmetic.
+    """
+    flat = np.asarray(sym, dtype=float).reshape(-1, 4).tolist()
+    f_spd = np.empty((len(flat), 4))
+    f_inv = np.empty((len(flat), 4))
+    for k, (a, b, _, c) in enumerate(flat):
+        half_diff = 0.5 * (a - c)
+        mean = 0.5 * (a + c)
+        r = math.hypot(half_diff, b)
+        mag_lo = max(abs(mean - r), floor)  # |eigenvalue m - r|
+        mag_hi = max(abs(mean + r), floor)  # |eigenvalue m + r|, eigenvector v
+        if r > 0.0:
+            cos2, sin2 = half_diff / r, b / r
+        else:
+            cos2, sin2 = 1.0, 0.0
+        # v v^T = (I + [[cos 2t, sin 2t], [sin 2t, -cos 2t]]) / 2
+        vxx, vyy, vxy = 0.5 * (1.0 + cos2), 0.5 * (1.0 - cos2), 0.5 * sin2
+        d = mag_hi - mag_lo
+        f_spd[k] = (mag_lo + d * vxx, d * vxy, d * vxy, mag_lo + d * vyy)
+        inv_lo, inv_hi = floor / mag_lo, floor / mag_hi
+        d = inv_hi - inv_lo
+        f_inv[k] = (inv_lo + d * vxx, d * vxy, d * vxy, inv_lo + d * vyy)
+    shape = np.shape(sym)
+    return f_spd.reshape(shape), f_inv.reshape(shape)
+
+
+@dataclass(frozen=True)
+class FisherResult:
+    """What ComputeFisher gives back for G goals (arrays indexed by goal first)."""
+
+    #: symmetrised LWR Jacobian (H + H^T) / 2, before making it SPD, (G, 2, 2)
+    F_sym: FloatArray
+    #: F_g made SPD (1/m), (G, 2, 2)
+    F: FloatArray
+    #: eigen_floor * F_g^-1, eigenvalues in (0, 1], (G, 2, 2)
+    F_inv: FloatArray
+    #: LWR velocity at p_t, the a~^R_{t,g} of Algorithm 2, (G, 2)
+    lwr_velocity: FloatArray
+    #: the policy's own action at s_t for each goal, (G, 4)
+    robot_actions: FloatArray
+
+
+def augmentation(
+    positions: FloatArray, obstacle: Cylinder, params: FisherParams
+) -> tuple[FloatArray, FloatArray]:
+    """Repulsion twins of the samples: ``(relative weights, velocities)``, each per sample.
+
+    The twin of a sample at signed distance d from the obstacle surface has
+    the velocity ``augment_gain * n`` (n the outward normal) and the weight
+    ``(1 - d / augment_margin_m)^2`` relative to the sample, zero beyond the
+    margin.
+    """
+    offset = positions - obstacle.center
+    rho = np.hypot(offset[:, 0], offset[:, 1])
+    d = rho - obstacle.radius_m
+    weight = np.clip(1.0 - d / params.augment_margin_m, 0.0, 1.0) ** 2
+    velocity = offset * (params.augment_gain / np.maximum(rho, 1e-12))[:, None]
+    return weight, velocity
+
+
+def compute_fisher(
+    position: FloatArray,
+    yaw_rad: float,
+    obstacle: Cylinder,
+    goals: FloatArray,
+    policy: RobotPolicy,
+    plan: FisherPlan,
+) -> FisherResult:
+    """Algorithm 2 for every goal in ``goals`` (G, 2) at gripper ``position`` (2,).
+
+    ``plan`` holds the parameters and the sample offsets (see `FisherPlan`).
+    The policy is called once, on G x (N + 1) states: the N samples and s_t
+    itself for every goal.
+    """
+    params = plan.params
+    offsets = plan.offsets
+    n_goals = goals.shape[0]
+    positions = np.empty((offsets.shape[0] + 1, 2))  # s_t, then the N samples
+    positions[0] = position
+    positions[1:] = position + offsets
+    m = positions.shape[0]
+    states = np.empty((n_goals, m, STATE_DIM))
+    states[:, :, GRIPPER] = positions
+    states[:, :, 2] = math.cos(yaw_rad)
+    states[:, :, 3] = math.sin(yaw_rad)
+    states[:, :, OBSTACLE] = obstacle.center
+    states[:, :, GOAL] = goals[:, None, :]
+    actions = np.asarray(policy.actions(states.reshape(-1, STATE_DIM)), dtype=float)
+    actions = actions.reshape(n_goals, m, -1)
+    robot_actions = actions[:, 0, :]
+    x = positions[1:]
+    y = actions[:, 1:, VELOCITY]
+    smoother = plan.smoother
+    if params.augment:
+        # A twin at the same position as its sample, with relative weight w
+        # and velocity r, is the same weighted least-squares problem as the
+        # sample alone with weight 1 + w and target (y + w r) / (1 + w).
+        aug_w, aug_v = augmentation(x, obstacle, params)
+        if aug_w.any():
+            weights = 1.0 + aug_w
+            y = (y + aug_w[:, None] * aug_v) / weights[:, None]
+            smoother = lwr_smoother(plan.diff, plan.kernel * weights, params.ridge)
+    pred = smoother @ y  # (G, 5, 2)
+    h = params.fd_step_m
+    # H[:, i, j] = d v_i / d p_j by central differences of the LWR model.
+    jac = np.empty((n_goals, 2, 2))
+    jac[:, :, 0] = pred[:, 1] - pred[:, 2]
+    jac[:, :, 1] = pred[:, 3] - pred[:, 4]
+    jac /= 2.0 * h
+    f_sym = 0.5 * (jac + np.swapaxes(jac, 1, 2))
+    f_spd, f_inv = make_spd(f_sym, params.eigen_floor_per_m)
+    return FisherResult(f_sym, f_spd, f_inv, pred[:, 0], robot_actions)
