@@ -1,0 +1,475 @@
+"""Library functions behind the CLI: create a study, run a participant, report progress.
+
+Example::
+
+    from study.protocol import load_protocol
+    from study.runner import ScriptedRunner
+    from study.session import init_study, run_participant
+
+    init_study("study.db", load_protocol("protocols/ngsc_2020.toml"))
+    run_participant("study.db", "P01", ScriptedRunner())   # synthetic trials, tests only
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import Engine, func, select
+from sqlalchemy.orm import Session
+
+from study import storage
+from study.errors import ParticipantIdError, ProtocolMismatchError, StorageError, TrialAborted
+from study.protocol import ProtocolFile, environment_spec, load_protocol
+from study.runner import TrialOutcome, TrialRecorder, TrialRunner, TrialSpec
+from study.schedule import Schedule, build_schedule
+from study.storage import (
+    EnvironmentRecord,
+    Participant,
+    ProtocolRecord,
+    Study,
+    Trial,
+)
+
+_CODE = re.compile(storage.PARTICIPANT_CODE_PATTERN)
+
+
+def validate_participant_code(code: str) -> str:
+    """``code`` if it is pseudonymous (P01..P999 a person, S01..S999 simulated), else an error."""
+    if not _CODE.fullmatch(code):
+        raise ParticipantIdError(
+            f"participant ID {code!r} is not valid: use P and 2-3 digits (P01) for a person, or S"
+            " and 2-3 digits (S01) for a simulated participant; never a name"
+        )
+    return code
+
+
+@dataclass(frozen=True)
+class InitResult:
+    db_url: str
+    study_name: str
+    protocol_hash: str
+    participants: int
+    trials: int
+    schedule: Schedule
+
+
+def init_study(
+    db: str | os.PathLike[str],
+    pf: ProtocolFile,
+    *,
+    allow_unbalanced: bool = False,
+    simulated: bool = False,
+) -> InitResult:
+    """Create a study database from ``pf``: protocol, environments, participants, planned trials.
+
+    Everything is written in one transaction. Raises `StorageError` if the
+    database is not empty, `UnbalancedError` for a count that cannot balance.
+    """
+    protocol = pf.protocol
+    schedule = build_schedule(
+        protocol, allow_unbalanced=allow_unbalanced, prefix="S" if simulated else "P"
+    )
+    url = storage.resolve_url(db)
+    engine = storage.make_engine(url)
+    try:
+        storage.create_schema(engine)
+        with Session(engine) as session, session.begin():
+            study = Study(
+                name=protocol.name, title=protocol.title, protocol_hash=pf.hash, seed=protocol.seed
+            )
+            session.add(study)
+            session.flush()
+            session.add(_protocol_record(pf, study.id))
+            for name in protocol.environment_names():
+                spec = environment_spec(protocol.environment(name))
+                session.add(EnvironmentRecord(study_id=study.id, name=name, spec=json.dumps(spec)))
+            session.flush()
+            n_trials = 0
+            for plan in schedule.plans:
+                participant = Participant(
+                    study_id=study.id,
+                    code=plan.code,
+                    simulated=simulated,
+                    protocol_hash=pf.hash,
+                    method_row=plan.method_row,
+                    environment_row=plan.environment_row,
+                )
+                session.add(participant)
+                session.flush()
+                session.execute(
+                    storage.insert(Trial),
+                    [
+                        {
+                            "participant_id": participant.id,
+                            "schedule_index": t.schedule_index,
+                            "set_index": t.set_index,
+                            "block_index": t.block_index,
+                            "episode_index": t.episode_index,
+                            "method": t.method,
+                            "method_label": t.method_label,
+                            "environment": t.environment,
+                            "practice": t.practice,
+                            "attempt": 1,
+                            "status": "planned",
+                            "controller_seed": t.controller_seed,
+                        }
+                        for t in plan.trials
+                    ],
+                )
+                n_trials += len(plan.trials)
+    finally:
+        engine.dispose()
+    return InitResult(url, protocol.name, pf.hash, len(schedule.plans), n_trials, schedule)
+
+
+def _protocol_record(pf: ProtocolFile, study_id: int) -> ProtocolRecord:
+    return ProtocolRecord(
+        hash=pf.hash,
+        study_id=study_id,
+        name=pf.protocol.name,
+        version=pf.protocol.version,
+        source_path=str(Path(pf.source_path).resolve()),
+        toml_text=pf.toml_text,
+        canonical_json=pf.canonical_json,
+    )
+
+
+def resolve_protocol(
+    session: Session,
+    participant: Participant,
+    protocol_path: str | os.PathLike[str] | None,
+    accept_protocol_change: bool,
+) -> ProtocolFile:
+    """The protocol to run ``participant`` under: the file given, or the one it was scheduled from.
+
+    The file is read again (so an edit is noticed) and its hash compared
+    with the participant's; a different hash raises `ProtocolMismatchError`
+    unless ``accept_protocol_change``, in which case the new protocol is
+    recorded and every attempt stores the hash it ran under.
+    """
+    record = session.get(ProtocolRecord, participant.protocol_hash)
+    if record is None:
+        raise StorageError(
+            f"protocol {participant.protocol_hash[:12]} of {participant.code} is missing"
+        )
+    path = protocol_path if protocol_path is not None else record.source_path
+    pf = load_protocol(path)
+    if pf.hash != participant.protocol_hash:
+        if not accept_protocol_change:
+            raise ProtocolMismatchError(
+                f"{participant.code} was scheduled under protocol {record.name} {record.version}"
+                f" (hash {record.hash[:12]}), but {pf.source_path} is now {pf.protocol.name}"
+                f" {pf.protocol.version} (hash {pf.short_hash}); refusing to run under a changed"
+                " protocol. Restore the file, or pass --accept-protocol-change to run on purpose"
+                " (each trial records the hash it ran under)"
+            )
+        if session.get(ProtocolRecord, pf.hash) is None:
+            study = storage.get_study(session)
+            session.add(_protocol_record(pf, study.id))
+            session.commit()
+    return pf
+
+
+def _check_compatible(pf: ProtocolFile, trials: list[Trial]) -> None:
+    protocol = pf.protocol
+    known_envs = set(protocol.environment_names())
+    for t in trials:
+        if t.method not in protocol.design.methods:
+            raise ProtocolMismatchError(
+                f"{pf.source_path}: trial {t.schedule_index} uses method {t.method}, which the"
+                " protocol no longer lists in design.methods"
+            )
+        if t.environment not in known_envs:
+            raise ProtocolMismatchError(
+                f"{pf.source_path}: trial {t.schedule_index} uses environment {t.environment},"
+                " which the protocol no longer lists"
+            )
+
+
+def _spec(trial: Trial, code: str, length: int, pf: ProtocolFile) -> TrialSpec:
+    p = pf.protocol
+    return TrialSpec(
+        trial_id=trial.id,
+        participant=code,
+        schedule_index=trial.schedule_index,
+        schedule_length=length,
+        set_index=trial.set_index,
+        block_index=trial.block_index,
+        episode_index=trial.episode_index,
+        attempt=trial.attempt,
+        practice=trial.practice,
+        method=trial.method,
+        method_label=trial.method_label,
+        environment=p.environment(trial.environment),
+        controller_params=p.controllers.params(),
+        robot_policy=p.controllers.robot_policy,
+        controller_seed=trial.controller_seed,
+        control_rate_hz=p.timing.control_rate_hz,
+        timeout_s=p.timing.trial_timeout_s,
+        joystick=p.joystick,
+        protocol_hash=pf.hash,
+    )
+
+
+@dataclass(frozen=True)
+class TrialReport:
+    """What happened to one attempt during `run_participant`."""
+
+    schedule_index: int
+    schedule_length: int
+    attempt: int
+    method_label: str
+    environment: str
+    practice: bool
+    status: str
+    outcome: str | None = None
+    reason: str | None = None
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    participant: str
+    recovered: int
+    completed: int
+    remaining: int
+    #: why the run stopped early (an aborted trial), or None
+    stopped: str | None
+    next_index: int | None
+
+
+def run_participant(
+    db: str | os.PathLike[str],
+    code: str,
+    runner: TrialRunner,
+    *,
+    protocol_path: str | os.PathLike[str] | None = None,
+    accept_protocol_change: bool = False,
+    max_trials: int | None = None,
+    recover: bool = False,
+    rescue_dir: Path | None = None,
+    on_trial: Callable[[TrialReport], None] | None = None,
+) -> RunSummary:
+    """Run ``code``'s next pending trials with ``runner``, in schedule order.
+
+    Attempts left running by a dead process become aborted first (and are
+    scheduled again). An aborted attempt (`TrialAborted`, an error of the
+    runner) is stored with its reason and stops the run; KeyboardInterrupt
+    is stored the same way and re-raised. Completed trials are never
+    touched. ``max_trials`` stops after that many attempts.
+    """
+    validate_participant_code(code)
+    engine = storage.open_engine(db)
+    try:
+        return _run(
+            engine,
+            code,
+            runner,
+            protocol_path=protocol_path,
+            accept_protocol_change=accept_protocol_change,
+            max_trials=max_trials,
+            recover=recover,
+            rescue_dir=rescue_dir,
+            on_trial=on_trial,
+        )
+    finally:
+        engine.dispose()
+
+
+def _run(
+    engine: Engine,
+    code: str,
+    runner: TrialRunner,
+    *,
+    protocol_path: str | os.PathLike[str] | None,
+    accept_protocol_change: bool,
+    max_trials: int | None,
+    recover: bool,
+    rescue_dir: Path | None,
+    on_trial: Callable[[TrialReport], None] | None,
+) -> RunSummary:
+    with Session(engine, expire_on_commit=False) as session:
+        participant = storage.get_participant(session, code)
+        pf = resolve_protocol(session, participant, protocol_path, accept_protocol_change)
+        recovered = storage.recover_running(engine, participant.id, force=recover)
+        session.expire_all()
+        live = storage.live_trials(session, participant.id)
+        pending = [t for t in live if t.status == "planned"]
+        _check_compatible(pf, pending)
+        length = len(live)
+    report = on_trial or (lambda _r: None)
+    completed = 0
+    stopped: str | None = None
+    if pending:
+        runner.open()
+    try:
+        for trial in pending[: max_trials if max_trials is not None else len(pending)]:
+            spec = _spec(trial, code, length, pf)
+            storage.mark_running(
+                engine,
+                trial.id,
+                runner=runner.name,
+                protocol_hash=pf.hash,
+                started_at=storage.utcnow(),
+            )
+            recorder = TrialRecorder(engine, trial.id, rescue_dir=rescue_dir)
+
+            def tell(status: str, outcome: str | None = None, reason: str | None = None) -> None:
+                report(
+                    TrialReport(
+                        spec.schedule_index,
+                        length,
+                        spec.attempt,
+                        spec.method_label,
+                        trial.environment,
+                        spec.practice,
+                        status,
+                        outcome,
+                        reason,
+                    )
+                )
+
+            try:
+                result = runner.run(spec, recorder)
+                if not isinstance(result, TrialOutcome):
+                    raise TypeError(f"{runner.name}.run returned {result!r}, not a TrialOutcome")
+            except KeyboardInterrupt:
+                reason = "interrupted by the experimenter (Ctrl-C)"
+                recorder.abort(reason)
+                tell("aborted", reason=reason)
+                raise
+            except TrialAborted as e:
+                reason = str(e) or "aborted by the runner"
+                recorder.abort(reason)
+                tell("aborted", reason=reason)
+                stopped = f"trial {spec.schedule_index} aborted: {reason}"
+                break
+            except Exception as e:
+                reason = f"runner error: {type(e).__name__}: {e}"
+                recorder.abort(reason, detail=traceback.format_exc())
+                tell("aborted", reason=reason)
+                stopped = f"trial {spec.schedule_index} aborted: {reason}"
+                break
+            recorder.finish(result)
+            completed += 1
+            tell("completed", outcome=result.outcome)
+    finally:
+        if pending:
+            runner.close()
+    with Session(engine) as session:
+        live = storage.live_trials(session, participant.id)
+        left = [t for t in live if t.status != "completed"]
+        next_index = left[0].schedule_index if left else None
+    return RunSummary(code, len(recovered), completed, len(left), stopped, next_index)
+
+
+# --- status -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ParticipantStatus:
+    code: str
+    protocol_hash: str
+    scheduled: int
+    completed: int
+    practice_completed: int
+    practice_scheduled: int
+    aborted_attempts: int
+    running: int
+    next_index: int | None
+
+
+@dataclass(frozen=True)
+class AbortedAttempt:
+    code: str
+    schedule_index: int
+    attempt: int
+    method_label: str
+    environment: str
+    ended_at: Any
+    reason: str
+
+
+@dataclass(frozen=True)
+class StudyStatus:
+    study_name: str
+    protocol_hash: str
+    participants: list[ParticipantStatus]
+    aborted: list[AbortedAttempt]
+
+
+def study_status(db: str | os.PathLike[str]) -> StudyStatus:
+    """Progress per participant and every aborted attempt with its reason."""
+    engine = storage.open_engine(db)
+    try:
+        with Session(engine) as session:
+            study = storage.get_study(session)
+            rows = session.execute(
+                select(
+                    Participant.code,
+                    Participant.protocol_hash,
+                    Trial.status,
+                    Trial.practice,
+                    func.count(),
+                    func.min(Trial.schedule_index),
+                )
+                .join(Trial, Trial.participant_id == Participant.id)
+                .group_by(Participant.code, Participant.protocol_hash, Trial.status, Trial.practice)
+                .order_by(Participant.code)
+            ).all()
+            counts: dict[str, dict[str, Any]] = {}
+            for code, phash, status, practice, n, first in rows:
+                c = counts.setdefault(code, {"hash": phash, "next": None})
+                key = (status, bool(practice))
+                c[key] = c.get(key, 0) + n
+                if status in ("planned", "running"):
+                    c["next"] = first if c["next"] is None else min(c["next"], first)
+            participants = []
+            for code, c in counts.items():
+
+                def n(status: str, practice: bool | None = None, c: dict[str, Any] = c) -> int:
+                    if practice is None:
+                        return c.get((status, False), 0) + c.get((status, True), 0)
+                    return int(c.get((status, practice), 0))
+
+                participants.append(
+                    ParticipantStatus(
+                        code=code,
+                        protocol_hash=c["hash"],
+                        scheduled=n("completed", False) + n("planned", False) + n("running", False),
+                        completed=n("completed", False),
+                        practice_completed=n("completed", True),
+                        practice_scheduled=n("completed", True)
+                        + n("planned", True)
+                        + n("running", True),
+                        aborted_attempts=n("aborted"),
+                        running=n("running"),
+                        next_index=c["next"],
+                    )
+                )
+            aborted = [
+                AbortedAttempt(
+                    code,
+                    t.schedule_index,
+                    t.attempt,
+                    t.method_label,
+                    t.environment,
+                    t.ended_at,
+                    t.reason or "",
+                )
+                for code, t in session.execute(
+                    select(Participant.code, Trial)
+                    .join(Trial, Trial.participant_id == Participant.id)
+                    .where(Trial.status == "aborted")
+                    .order_by(Participant.code, Trial.schedule_index, Trial.attempt)
+                ).all()
+            ]
+            return StudyStatus(study.name, study.protocol_hash, participants, aborted)
+    finally:
+        engine.dispose()
