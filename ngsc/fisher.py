@@ -52,7 +52,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ngsc.errors import InvalidParameterError
-from ngsc.geometry import Cylinder
+from ngsc.geometry import Cylinder, signed_distance, signed_distance_gradient
 from ngsc.policy import GOAL, GRIPPER, OBSTACLE, STATE_DIM, VELOCITY, RobotPolicy
 
 FloatArray = NDArray[np.float64]
@@ -74,8 +74,9 @@ class FisherParams:
     eigen_floor_per_m: float = 4.0
     #: add signed-distance repulsion points near the obstacle
     augment: bool = True
-    augment_margin_m: float = 0.07
+    augment_margin_m: float = 0.08
     augment_gain: float = 2.0
+    augment_power: float = 2.0
     #: Tikhonov term of the weighted normal equations (numerical safety only)
     ridge: float = 1e-10
 
@@ -93,9 +94,12 @@ class FisherParams:
         ):
             if not getattr(self, name) > 0:
                 raise InvalidParameterError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.augment_gain < 0 or self.ridge < 0:
+        for name in ("augment_gain", "ridge"):
+            if getattr(self, name) < 0:
+                raise InvalidParameterError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.augment_power < 1:
             raise InvalidParameterError(
-                f"augment_gain and ridge must be >= 0, got {self.augment_gain}, {self.ridge}"
+                f"augment_power must be >= 1 (a continuous Jacobian), got {self.augment_power}"
             )
 
 
@@ -254,21 +258,20 @@ class FisherResult:
 
 
 def augmentation(
-    positions: FloatArray, obstacle: Cylinder, params: FisherParams
-) -> tuple[FloatArray, FloatArray]:
-    """Repulsion twins of the samples: ``(relative weights, velocities)``, each per sample.
+    positions: FloatArray, position: FloatArray, obstacle: Cylinder, params: FisherParams
+) -> FloatArray:
+    """Repulsion velocities (N, 2) added to the samples' actions near the obstacle.
 
-    The twin of a sample at signed distance d from the obstacle surface has
-    the velocity ``augment_gain * n`` (n the outward normal) and the weight
-    ``(1 - d / augment_margin_m)^2`` relative to the sample, zero beyond the
-    margin.
+    ``augment_gain * clip(1 - d_i / augment_margin_m, 0, 1)^augment_power``
+    along the signed distance gradient at the query position ``position``,
+    with d_i the signed distance of sample i (see the module docstring).
     """
-    offset = positions - obstacle.center
-    rho = np.hypot(offset[:, 0], offset[:, 1])
-    d = rho - obstacle.radius_m
-    weight = np.clip(1.0 - d / params.augment_margin_m, 0.0, 1.0) ** 2
-    velocity = offset * (params.augment_gain / np.maximum(rho, 1e-12))[:, None]
-    return weight, velocity
+    d = signed_distance(positions, obstacle)
+    ramp = np.clip(1.0 - d / params.augment_margin_m, 0.0, 1.0)
+    magnitude = params.augment_gain * ramp**params.augment_power
+    normal = signed_distance_gradient(position, obstacle)
+    out: FloatArray = magnitude[:, None] * normal
+    return out
 
 
 def compute_fisher(
@@ -303,17 +306,9 @@ def compute_fisher(
     robot_actions = actions[:, 0, :]
     x = positions[1:]
     y = actions[:, 1:, VELOCITY]
-    smoother = plan.smoother
     if params.augment:
-        # A twin at the same position as its sample, with relative weight w
-        # and velocity r, is the same weighted least-squares problem as the
-        # sample alone with weight 1 + w and target (y + w r) / (1 + w).
-        aug_w, aug_v = augmentation(x, obstacle, params)
-        if aug_w.any():
-            weights = 1.0 + aug_w
-            y = (y + aug_w[:, None] * aug_v) / weights[:, None]
-            smoother = lwr_smoother(plan.diff, plan.kernel * weights, params.ridge)
-    pred = smoother @ y  # (G, 5, 2)
+        y = y + augmentation(x, position, obstacle, params)
+    pred = plan.smoother @ y  # (G, 5, 2)
     h = params.fd_step_m
     # H[:, i, j] = d v_i / d p_j by central differences of the LWR model.
     jac = np.empty((n_goals, 2, 2))

@@ -1,0 +1,47 @@
+"""Shared generators for the `ngsc` tests: seeded sweeps over random environments."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from ngsc.controllers import StepContext
+from ngsc.geometry import Environment, sample_environment, signed_distance
+
+N_CASES = 1000
+
+
+@dataclass(frozen=True)
+class Case:
+    """One sampled situation: environment, gripper pose, user command, step context."""
+
+    env: Environment
+    pose: np.ndarray
+    a_h: np.ndarray
+    context: StepContext
+
+
+def random_cases(
+    seed: int, n: int = N_CASES, min_obstacle_distance_m: float = 0.0
+) -> Iterator[Case]:
+    """``n`` random cases: random environment, phase, pose outside the obstacle, command."""
+    rng = np.random.default_rng(seed)
+    made = 0
+    while made < n:
+        env = sample_environment(rng)
+        p = rng.uniform(0.0, 0.5, size=2)
+        if signed_distance(p, env.obstacle) <= min_obstacle_distance_m:
+            continue
+        pick = rng.random() < 0.5
+        goals = env.object_positions() if pick else env.place.center[None, :]
+        speed = rng.uniform(0.01, 0.2)
+        heading = rng.uniform(-math.pi, math.pi)
+        a_h = np.array(
+            [speed * math.cos(heading), speed * math.sin(heading), rng.uniform(-1.0, 1.0)]
+        )
+        pose = np.array([p[0], p[1], rng.uniform(-math.pi, math.pi)])
+        yield Case(env, pose, a_h, StepContext(goals, env.obstacle, env.start.position))
+        made += 1
