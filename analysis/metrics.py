@@ -1,0 +1,239 @@
+"""Per-trial metrics of Section VIII: duration, travel distance, proximity, cosine distance.
+
+Definitions (all planar, in the table frame):
+
+- **duration** (s): ``trials.duration_s``, from the first user input to the
+  release, as the platform records it. NaN when the trial had no input.
+- **travel distance** (cm): length of the polyline through the reached
+  gripper positions ``(x_m, y_m)`` of all samples of the trial, in step
+  order, times 100.
+- **minimum proximity** (cm): the smallest distance from the gripper centre
+  to the obstacle's surface (the obstacle is a vertical cylinder, so this is
+  the distance from the gripper centre to the cylinder axis minus its
+  radius) over the trial, times 100. Negative means the gripper centre was
+  inside the obstacle. Taken from ``samples.obstacle_distance_m``; samples
+  where it is NULL use the environment's obstacle from ``environments.spec``.
+- **cosine distance**: ``1 - cos(angle)`` between the planar raw user command
+  ``(user_vx, user_vy)`` and the planar executed command ``(cmd_vx, cmd_vy)``,
+  averaged over the steps with input, i.e. where ``|user| > input_eps``.
+  0 means the executed command points where the user pushed, 1 orthogonal,
+  2 opposite. A step with input whose executed command is zero
+  (``|cmd| <= input_eps``) counts as distance 1: none of the user's command
+  was executed, which is the cosine distance of a command with no component
+  along the user's. Such steps are counted per trial (``n_zero_cmd_steps``)
+  so a reader can see how often it happened. Table I reports it x 1e-2
+  (column ``cosine_e2`` = 100 x distance).
+- **success** / **timeout**: from ``trials.outcome``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import pandas as pd
+
+INPUT_EPS = 1e-9
+
+METRICS: tuple[str, ...] = ("duration_s", "travel_cm", "proximity_cm", "cosine_e2")
+"""The four metrics of Table I, in the paper's column order."""
+
+METRIC_LABELS: dict[str, str] = {
+    "duration_s": "Duration",
+    "travel_cm": "Travel Dist.",
+    "proximity_cm": "Proximity",
+    "cosine_e2": "Cosine Dist.",
+}
+METRIC_UNITS: dict[str, str] = {
+    "duration_s": "s",
+    "travel_cm": "cm",
+    "proximity_cm": "cm",
+    "cosine_e2": "x 1e-2",
+}
+METRIC_LONG_NAMES: dict[str, str] = {
+    "duration_s": "task duration",
+    "travel_cm": "travel distance",
+    "proximity_cm": "minimum proximity to the obstacle",
+    "cosine_e2": "cosine distance",
+}
+
+
+def path_length_m(x_m: np.ndarray, y_m: np.ndarray) -> float:
+    """Return the length (m) of the polyline through the points (x_m, y_m)."""
+    x, y = np.asarray(x_m, dtype=float), np.asarray(y_m, dtype=float)
+    return float(np.hypot(np.diff(x), np.diff(y)).sum())
+
+
+def obstacle_surface_distance_m(
+    x_m: np.ndarray, y_m: np.ndarray, obstacle: Mapping[str, float]
+) -> np.ndarray:
+    """Return the distance (m) from each gripper centre to the cylinder obstacle's surface."""
+    return (
+        np.hypot(np.asarray(x_m) - obstacle["x_m"], np.asarray(y_m) - obstacle["y_m"])
+        - obstacle["radius_m"]
+    )
+
+
+def cosine_distance_steps(
+    user_xy: np.ndarray, cmd_xy: np.ndarray, input_eps: float = INPUT_EPS
+) -> np.ndarray:
+    """Return 1 - cos(user, cmd) per step; NaN where the user gave no input.
+
+    ``user_xy`` and ``cmd_xy`` have shape (n, 2). A zero executed command
+    under non-zero input gives 1 (see the module docstring).
+    """
+    user = np.asarray(user_xy, dtype=float).reshape(-1, 2)
+    cmd = np.asarray(cmd_xy, dtype=float).reshape(-1, 2)
+    user_norm = np.hypot(user[:, 0], user[:, 1])
+    cmd_norm = np.hypot(cmd[:, 0], cmd[:, 1])
+    has_input = user_norm > input_eps
+    moving = cmd_norm > input_eps
+    dot = user[:, 0] * cmd[:, 0] + user[:, 1] * cmd[:, 1]
+    denom = np.where(has_input & moving, user_norm * cmd_norm, 1.0)
+    cos = np.where(has_input & moving, np.clip(dot / denom, -1.0, 1.0), 0.0)
+    return np.where(has_input, 1.0 - cos, np.nan)
+
+
+def mean_cosine_distance(
+    user_xy: np.ndarray, cmd_xy: np.ndarray, input_eps: float = INPUT_EPS
+) -> float:
+    """Return the mean cosine distance over the steps with input (NaN if none)."""
+    d = cosine_distance_steps(user_xy, cmd_xy, input_eps)
+    return float(np.nanmean(d)) if np.isfinite(d).any() else float("nan")
+
+
+def trial_metrics(
+    trials: pd.DataFrame,
+    samples: pd.DataFrame,
+    environments: pd.DataFrame | None = None,
+    *,
+    input_eps: float = INPUT_EPS,
+) -> pd.DataFrame:
+    """Return one row of metrics per completed, non-practice trial.
+
+    ``trials`` and ``samples`` are the long frames of
+    :func:`analysis.load.load_study` (samples sorted by trial and step).
+    Columns: the trial's identifiers (``trial_id``, ``participant``,
+    ``method``, ``environment``, ``set_index``, ``episode_index``,
+    ``attempt``), ``outcome``, ``success``, ``timeout``, the four
+    :data:`METRICS`, ``cosine_dist`` (unscaled), ``n_samples``,
+    ``n_input_steps`` and ``n_zero_cmd_steps``. A trial without samples has
+    NaN metrics and ``n_samples`` 0; it is kept, not dropped.
+    """
+    analysed = trials[
+        (trials["status"] == "completed") & ~trials["practice"].fillna(False).astype(bool)
+    ]
+    keep = [
+        c
+        for c in (
+            "trial_id",
+            "participant",
+            "method",
+            "environment",
+            "set_index",
+            "episode_index",
+            "attempt",
+            "study_id",
+            "outcome",
+            "success",
+            "duration_s",
+        )
+        if c in analysed.columns
+    ]
+    out = analysed[keep].reset_index(drop=True).copy()
+    out["timeout"] = out["outcome"] == "timeout"
+    out["success"] = out["outcome"] == "success"
+
+    s = samples[samples["trial_id"].isin(out["trial_id"])]
+    per_trial = _sample_metrics(s, out, environments, input_eps)
+    out = out.merge(per_trial, on="trial_id", how="left")
+    out["n_samples"] = out["n_samples"].fillna(0).astype(int)
+    out["n_input_steps"] = out["n_input_steps"].fillna(0).astype(int)
+    out["n_zero_cmd_steps"] = out["n_zero_cmd_steps"].fillna(0).astype(int)
+    out["cosine_e2"] = 100.0 * out["cosine_dist"]
+    return out
+
+
+def _sample_metrics(
+    s: pd.DataFrame,
+    trials: pd.DataFrame,
+    environments: pd.DataFrame | None,
+    input_eps: float,
+) -> pd.DataFrame:
+    """Vectorised per-trial reductions over samples sorted by (trial_id, step)."""
+    columns = [
+        "trial_id",
+        "n_samples",
+        "travel_cm",
+        "proximity_cm",
+        "cosine_dist",
+        "n_input_steps",
+        "n_zero_cmd_steps",
+    ]
+    if s.empty:
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in columns})
+    if not s["trial_id"].is_monotonic_increasing:
+        s = s.sort_values(["trial_id", "step"], kind="stable")
+    tid = s["trial_id"].to_numpy()
+    x = s["x_m"].to_numpy(dtype=float)
+    y = s["y_m"].to_numpy(dtype=float)
+    starts = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
+    ids = tid[starts]
+    counts = np.diff(np.r_[starts, len(tid)])
+
+    step_len = np.r_[0.0, np.hypot(np.diff(x), np.diff(y))]
+    step_len[starts] = 0.0  # no segment across two trials
+    travel_m = np.add.reduceat(step_len, starts)
+
+    obstacle_d = s["obstacle_distance_m"].to_numpy(dtype=float).copy()
+    missing = np.isnan(obstacle_d)
+    if missing.any() and environments is not None and not environments.empty:
+        obstacle_d[missing] = _distance_from_spec(s[missing], trials, environments)
+    # fmin ignores NaN; a trial with no distance at all stays NaN.
+    proximity_m = np.fmin.reduceat(obstacle_d, starts)
+
+    user = s[["user_vx", "user_vy"]].to_numpy(dtype=float)
+    cmd = s[["cmd_vx", "cmd_vy"]].to_numpy(dtype=float)
+    d = cosine_distance_steps(user, cmd, input_eps)
+    has_input = np.isfinite(d)
+    zero_cmd = has_input & (np.hypot(cmd[:, 0], cmd[:, 1]) <= input_eps)
+    n_input = np.add.reduceat(has_input.astype(np.int64), starts)
+    sum_d = np.add.reduceat(np.where(has_input, d, 0.0), starts)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_d = np.where(n_input > 0, sum_d / np.maximum(n_input, 1), np.nan)
+    return pd.DataFrame(
+        {
+            "trial_id": ids,
+            "n_samples": counts,
+            "travel_cm": 100.0 * travel_m,
+            "proximity_cm": 100.0 * proximity_m,
+            "cosine_dist": mean_d,
+            "n_input_steps": n_input,
+            "n_zero_cmd_steps": np.add.reduceat(zero_cmd.astype(np.int64), starts),
+        }
+    )
+
+
+def _distance_from_spec(
+    s: pd.DataFrame, trials: pd.DataFrame, environments: pd.DataFrame
+) -> np.ndarray:
+    """Obstacle surface distance from the environment spec, for samples lacking it."""
+    env_of_trial = trials.set_index("trial_id")["environment"]
+    study_of_trial = trials.set_index("trial_id")["study_id"] if "study_id" in trials else None
+    out = np.full(len(s), np.nan)
+    tids = s["trial_id"].to_numpy()
+    for tid in np.unique(tids):
+        env = env_of_trial.get(tid)
+        rows = environments[environments["name"] == env]
+        if study_of_trial is not None and len(rows) > 1:
+            rows = rows[rows["study_id"] == study_of_trial.get(tid)]
+        if rows.empty:
+            continue
+        obstacle = rows.iloc[0]["spec"].get("obstacle")
+        if not obstacle:
+            continue
+        mask = tids == tid
+        out[mask] = obstacle_surface_distance_m(
+            s["x_m"].to_numpy()[mask], s["y_m"].to_numpy()[mask], obstacle
+        )
+    return out
