@@ -217,7 +217,7 @@ AvoidanceSpec = _params_model(ngsc.AvoidanceParams)
 
 
 class Controllers(_Strict):
-    """The controllers' parameters; a missing table takes `ngsc`'s defaults (hashed all the same)."""
+    """The controllers' parameters; a missing table takes `ngsc`'s defaults (hashed too)."""
 
     #: "network": the trained policy shipped with ngsc (the paper's setup);
     #: "analytic": `ngsc.AnalyticExpert`

@@ -268,9 +268,9 @@ class TrialRecorder:
         )
 
     def abort(self, reason: str, detail: str = "") -> int | None:
-        """Store the attempt as aborted with ``reason`` (and what it buffered); a new attempt is planned.
+        """Store the attempt as aborted with ``reason``; the id of the new planned attempt.
 
-        Returns the id of the new planned attempt.
+        What the attempt buffered is stored with it.
         """
         self.events.append(
             {

@@ -40,6 +40,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
+import itertools
 import math
 from collections import Counter
 from collections.abc import Iterable, Sequence
@@ -245,7 +246,7 @@ def _position_and_pair_check(
             return [BalanceCheck(what, False, f"sequence {list(seq)} is not a permutation")]
         for i, x in enumerate(seq):
             positions[(x, i)] += 1
-        for a, b in zip(seq, seq[1:], strict=False):
+        for a, b in itertools.pairwise(seq):
             pairs[(a, b)] += 1
     pos_counts = [positions[(x, i)] for x in items for i in range(n)]
     pair_counts = [pairs[(a, b)] for a in items for b in items if a != b]
@@ -349,7 +350,15 @@ def build_schedule(
         r_m, r_e = method_rows[i], env_rows[i]
         trials: list[ScheduledTrial] = []
 
-        def add(set_index: int, block: int, episode: int, method: str, env: str) -> None:
+        def add(
+            set_index: int,
+            block: int,
+            episode: int,
+            method: str,
+            env: str,
+            trials: list[ScheduledTrial] = trials,
+            code: str = code,
+        ) -> None:
             trials.append(
                 ScheduledTrial(
                     participant=code,

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Engine, func, insert, select
 from sqlalchemy.orm import Session
 
 from study import storage
@@ -104,7 +104,7 @@ def init_study(
                 session.add(participant)
                 session.flush()
                 session.execute(
-                    storage.insert(Trial),
+                    insert(Trial),
                     [
                         {
                             "participant_id": participant.id,
@@ -320,14 +320,20 @@ def _run(
             )
             recorder = TrialRecorder(engine, trial.id, rescue_dir=rescue_dir)
 
-            def tell(status: str, outcome: str | None = None, reason: str | None = None) -> None:
+            def tell(
+                status: str,
+                outcome: str | None = None,
+                reason: str | None = None,
+                spec: TrialSpec = spec,
+                environment: str = trial.environment,
+            ) -> None:
                 report(
                     TrialReport(
                         spec.schedule_index,
                         length,
                         spec.attempt,
                         spec.method_label,
-                        trial.environment,
+                        environment,
                         spec.practice,
                         status,
                         outcome,
