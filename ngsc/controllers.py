@@ -241,7 +241,7 @@ class NaturalGradient(Controller):
             self.policy,
             self.plan,
         )
-        f_inv = np.tensordot(beliefs, fisher.F_inv, axes=1)
+        f_inv = (beliefs @ fisher.F_inv.reshape(-1, 4)).reshape(2, 2)
         u = np.empty(3)
         u[:2] = f_inv @ a_h[:2]
         u[2] = a_h[2]

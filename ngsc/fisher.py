@@ -6,8 +6,8 @@ For each goal g (paper, Section IV-C and VI-B):
    components, heading, obstacle and goal, are those of ``s_t``);
 2. infer the robot actions there in one batched policy call (all goals at once);
 3. fit a locally weighted linear regression (LWR) of the velocity part of the
-   action on position, with a Gaussian kernel, augmented near the obstacle by
-   repulsion points from its signed distance field;
+   action on position, with a Gaussian kernel, the actions augmented near the
+   obstacle by a repulsion from its signed distance field;
 4. query the LWR model at ``p_t`` and take its Jacobian H by central finite
    differences (each query point gets its own weighted fit, as LWR does);
 5. ``F_g = (H + H^T) / 2``, then made SPD.
@@ -33,14 +33,28 @@ Decisions the paper leaves open, and why:
   seeded generator) and reused at every step, so F varies smoothly along a
   trajectory instead of jittering with fresh samples; their spread is
   ``sample_std_m``.
-- **Augmentation.** Every sample within ``augment_margin_m`` of the obstacle
-  surface gets a twin at the same position whose action is the outward
-  normal (the signed distance gradient) times ``augment_gain``, with weight
-  ``(1 - d / augment_margin_m)^2`` relative to the policy's point there. The
-  weight vanishes at the margin with zero slope, so the LWR field (and F) is
-  continuous, and it grows toward the surface, which makes the fitted field
-  a source whose steep normal derivative attenuates motion along the
-  obstacle's normal.
+- **Augmentation.** Near the obstacle the samples' actions are augmented
+  with a repulsion from its signed distance field before the fit: a sample
+  at signed distance ``d_i < augment_margin_m`` gets
+  ``augment_gain * (1 - d_i / augment_margin_m)^augment_power`` added along
+  the signed distance gradient at ``p_t``. Its magnitude comes from each
+  sample's own distance, so the fitted field gains a steep derivative along
+  the normal, where F should attenuate motion toward the pole; the push is
+  along the normal at ``p_t`` (the pole seen from ``p_t`` as its tangent
+  plane) because a radial push, whose direction turns quickly around a thin
+  pole, would add divergence across the normal and slow sliding along the
+  pole more than approaching it. With ``augment_power >= 1`` the repulsion
+  vanishes at the margin, so F is continuous there. Because the sample
+  positions do not change, this keeps the LWR smoother fixed (`FisherPlan`).
+- **Near the goal.** Within about two bandwidths of a goal the local fit
+  sees the flow converge from every side, so the Jacobian of the smoothed
+  sink becomes isotropic and F^-1 rounds again: the user regains lateral
+  authority for the final alignment. The "authority grows with distance"
+  property holds from about three bandwidths out.
+- **Nearly tangential commands near the pole.** F's axes follow the fitted
+  field and are not exactly the pole's normal, so a command almost parallel
+  to the surface can gain a small component toward it; commands with a
+  clear component toward the pole have it attenuated.
 """
 
 from __future__ import annotations
@@ -177,9 +191,9 @@ class FisherPlan:
     """The fixed part of ComputeFisher for one set of sample offsets.
 
     The samples and the finite-difference queries both move with p_t, so
-    their relative positions, the kernel weights and (away from the
-    obstacle, where no point is augmented) the LWR smoother are the same at
-    every step; they are computed once here.
+    their relative positions, the kernel weights and the LWR smoother are the
+    same at every step (the augmentation changes the targets, not the
+    weights); they are computed once here.
     """
 
     params: FisherParams
@@ -189,8 +203,10 @@ class FisherPlan:
     diff: FloatArray
     #: Gaussian kernel weights, (5, N)
     kernel: FloatArray
-    #: LWR smoother without augmentation, (5, N)
+    #: LWR smoother, (5, N)
     smoother: FloatArray
+    #: largest distance of a sample from p_t
+    reach_m: float
 
     @classmethod
     def build(cls, params: FisherParams, offsets: FloatArray) -> FisherPlan:
@@ -200,7 +216,9 @@ class FisherPlan:
             raise InvalidParameterError(f"offsets must have shape (N >= 3, 2), got {offsets.shape}")
         diff = offsets[None, :, :] - (_STENCIL * params.fd_step_m)[:, None, :]
         kernel = gaussian_kernel(diff, params.bandwidth_m)
-        return cls(params, offsets, diff, kernel, lwr_smoother(diff, kernel, params.ridge))
+        smoother = lwr_smoother(diff, kernel, params.ridge)
+        reach = float(np.hypot(offsets[:, 0], offsets[:, 1]).max())
+        return cls(params, offsets, diff, kernel, smoother, reach)
 
     @classmethod
     def sample(cls, params: FisherParams, rng: np.random.Generator) -> FisherPlan:
@@ -306,7 +324,9 @@ def compute_fisher(
     robot_actions = actions[:, 0, :]
     x = positions[1:]
     y = actions[:, 1:, VELOCITY]
-    if params.augment:
+    # No sample can be within the margin when p_t is farther than margin + reach.
+    clearance = math.hypot(position[0] - obstacle.x_m, position[1] - obstacle.y_m)
+    if params.augment and clearance - obstacle.radius_m < params.augment_margin_m + plan.reach_m:
         y = y + augmentation(x, position, obstacle, params)
     pred = plan.smoother @ y  # (G, 5, 2)
     h = params.fd_step_m
