@@ -1,9 +1,10 @@
 """The ``study`` command: thin over `study.session`, `study.schedule` and `study.export`.
 
 Exit codes: 0 done; 1 refused or failed (database state, protocol changed,
-runner missing, trial aborted); 2 bad input (invalid protocol file,
-participant ID, usage); 130 interrupted with Ctrl-C (the trial is stored
-as aborted and runs again on resume).
+runner missing, trial aborted); 2 bad input (invalid protocol file, a
+participant count that cannot balance, participant ID, usage); 130
+interrupted with Ctrl-C (the trial is stored as aborted and runs again on
+resume).
 
 Example::
 
@@ -60,7 +61,9 @@ def _console(stderr: bool = False) -> Console:
 
 def _fail(error: Exception) -> NoReturn:
     """Print one line for ``error`` and exit with its code (module docstring)."""
-    bad_input = isinstance(error, errors.ProtocolError | errors.ParticipantIdError)
+    bad_input = isinstance(
+        error, errors.ProtocolError | errors.ParticipantIdError | errors.UnbalancedError
+    )
     _console(stderr=True).print(f"error: {error}", markup=False)
     raise typer.Exit(code=2 if bad_input else 1)
 

@@ -30,7 +30,7 @@ import math
 import os
 import signal
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol, runtime_checkable
@@ -412,8 +412,9 @@ class ScriptedRunner:
         return TrialOutcome("success", step * dt_s - (first_input_t or 0.0))
 
 
-#: Runner factories by name: "module:callable". The callable takes keyword options.
-RUNNERS: dict[str, str] = {
+#: Runner factories by name: "module:callable" (imported when asked for) or a callable.
+#: The callable takes keyword options and returns a `TrialRunner`.
+RUNNERS: dict[str, str | Callable[..., TrialRunner]] = {
     "pybullet": "study.teleop:make_runner",
     "scripted": "study.runner:ScriptedRunner",
 }
@@ -432,6 +433,8 @@ def load_runner(name: str = DEFAULT_RUNNER, **options: Any) -> TrialRunner:
         raise RunnerNotInstalledError(
             f"unknown trial runner {name!r}; known: {', '.join(RUNNERS)}"
         ) from None
+    if callable(target):
+        return _checked(target(**options), name)
     module_name, _, attr = target.partition(":")
     try:
         module = importlib.import_module(module_name)
@@ -444,8 +447,10 @@ def load_runner(name: str = DEFAULT_RUNNER, **options: Any) -> TrialRunner:
         raise RunnerNotInstalledError(
             f"the {name} runner needs {e.name}, which is not installed (pip install {e.name})"
         ) from None
-    factory = getattr(module, attr)
-    runner = factory(**options)
+    return _checked(getattr(module, attr)(**options), name)
+
+
+def _checked(runner: Any, name: str) -> TrialRunner:
     if not isinstance(runner, TrialRunner):
-        raise RunnerNotInstalledError(f"{target} did not return a TrialRunner")
+        raise RunnerNotInstalledError(f"runner {name!r} did not give a TrialRunner: {runner!r}")
     return runner

@@ -44,7 +44,7 @@ import itertools
 import math
 from collections import Counter
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TypeVar
 
 from study.errors import ScheduleError, UnbalancedError
@@ -268,12 +268,48 @@ def _position_and_pair_check(
     return checks
 
 
-def verify_balance(schedule_plans: Sequence[ParticipantPlan], protocol: Protocol) -> BalanceReport:
+@dataclass(frozen=True)
+class ScheduleDesign:
+    """What the schedule depends on; `ScheduleDesign.from_protocol` takes it from a protocol.
+
+    Methods are plain names here, so the square machinery can be checked with
+    any number of them (ngsc has four).
+    """
+
+    methods: tuple[str, ...]
+    environments: tuple[str, ...]
+    labels: dict[str, str]
+    sets: int
+    participants: int
+    seed: int
+    practice_trials_per_method: int = 0
+    practice_environments: tuple[str, ...] = ()
+
+    @classmethod
+    def from_protocol(cls, protocol: Protocol, participants: int | None = None) -> ScheduleDesign:
+        d = protocol.design
+        return cls(
+            methods=tuple(d.methods),
+            environments=tuple(d.environments),
+            labels=dict(protocol.labels),
+            sets=d.sets,
+            participants=d.participants if participants is None else participants,
+            seed=protocol.seed,
+            practice_trials_per_method=protocol.practice.trials_per_method,
+            practice_environments=tuple(protocol.practice.environments),
+        )
+
+
+def verify_balance(
+    schedule_plans: Sequence[ParticipantPlan], design: ScheduleDesign | Protocol
+) -> BalanceReport:
     """Check every balance property of the module docstring over ``schedule_plans``."""
-    methods = protocol.design.methods
-    envs = protocol.design.environments
+    if isinstance(design, Protocol):
+        design = ScheduleDesign.from_protocol(design)
+    methods = list(design.methods)
+    envs = list(design.environments)
     checks: list[BalanceCheck] = []
-    for s in range(1, protocol.design.sets + 1):
+    for s in range(1, design.sets + 1):
         method_orders: list[list[str]] = []
         env_orders: dict[int, list[list[str]]] = {}
         for plan in schedule_plans:
@@ -305,7 +341,7 @@ def verify_balance(schedule_plans: Sequence[ParticipantPlan], protocol: Protocol
 
 
 def build_schedule(
-    protocol: Protocol,
+    protocol: Protocol | ScheduleDesign,
     *,
     participants: int | None = None,
     allow_unbalanced: bool = False,
@@ -316,8 +352,11 @@ def build_schedule(
     Raises `UnbalancedError` for a count that cannot balance unless
     ``allow_unbalanced``; the report then records what is unbalanced.
     """
-    design = protocol.design
-    n = design.participants if participants is None else participants
+    if isinstance(protocol, Protocol):
+        design = ScheduleDesign.from_protocol(protocol, participants)
+    else:
+        design = protocol if participants is None else replace(protocol, participants=participants)
+    n = design.participants
     if n < 1:
         raise ScheduleError(f"participants must be >= 1, got {n}")
     methods, envs = design.methods, design.environments
@@ -330,7 +369,7 @@ def build_schedule(
             raise UnbalancedError(message)
         notes.append(message.removesuffix("; or pass --allow-unbalanced"))
 
-    seed = protocol.seed
+    seed = design.seed
     method_of = SeededShuffler(seed, "method-symbols").shuffled(methods)
     env_of = SeededShuffler(seed, "environment-symbols").shuffled(envs)
     method_rows = SeededShuffler(seed, "method-rows").shuffled(
@@ -342,7 +381,7 @@ def build_schedule(
     # One controller seed for every trial: every participant meets the same NG
     # (its Fisher sample offsets come from this seed), so methods differ only by method.
     controller_seed = seed % 2**31
-    practice_envs = protocol.practice.environments
+    practice_envs = design.practice_environments
 
     plans = []
     for i in range(n):
@@ -368,7 +407,7 @@ def build_schedule(
                     episode_index=episode,
                     practice=set_index == 0,
                     method=method,
-                    method_label=protocol.label(method),
+                    method_label=design.labels[method],
                     environment=env,
                     controller_seed=controller_seed,
                 )
@@ -377,7 +416,7 @@ def build_schedule(
         first_order = [method_of[x] for x in method_square[r_m]]
         episode = 0
         for k, method in enumerate(first_order):
-            for _ in range(protocol.practice.trials_per_method):
+            for _ in range(design.practice_trials_per_method):
                 add(0, k + 1, episode + 1, method, practice_envs[episode % len(practice_envs)])
                 episode += 1
         for s in range(1, design.sets + 1):
@@ -390,7 +429,7 @@ def build_schedule(
                     add(s, k + 1, episode, method, env_of[x])
         plans.append(ParticipantPlan(code, r_m, r_e, tuple(trials)))
 
-    report = verify_balance(plans, protocol)
+    report = verify_balance(plans, design)
     if not report.balanced and not allow_unbalanced:
         # Only reachable through a bug: a balanced count must give a balanced schedule.
         raise ScheduleError("schedule failed its balance check: " + "; ".join(report.problems()))

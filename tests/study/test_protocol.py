@@ -1,0 +1,106 @@
+"""Protocol loading: the paper's file, the hash, and one-line refusals of bad files."""
+
+from __future__ import annotations
+
+import pytest
+from typer.testing import CliRunner
+
+import ngsc
+from study.cli import app
+from study.errors import ProtocolError
+from study.protocol import load_protocol
+from tests.study.conftest import mutate
+
+
+def test_paper_protocol_matches_the_paper(paper) -> None:
+    p = paper.protocol
+    assert p.design.participants == 16
+    assert p.design.methods == ["DC", "NG", "LB", "OA"]
+    assert p.design.environments == ["E1", "E2", "E3", "E4"]
+    assert p.design.sets == 3 and p.design.episodes_per_set == 16
+    assert p.timing.control_rate_hz == 30.0
+    assert p.timing.trial_timeout_s > 0
+    assert p.practice.trials_per_method >= 1
+    assert all(p.environment(n) == ngsc.STUDY_ENVIRONMENTS[n] for n in p.design.environments)
+    assert isinstance(p.controllers.params(), ngsc.ControllerParams)
+    assert len(paper.hash) == 64
+
+
+def test_hash_ignores_comments_and_follows_values(paper_text, write_protocol) -> None:
+    base = load_protocol(write_protocol(paper_text, "a.toml"))
+    commented = load_protocol(write_protocol("# a new comment\n" + paper_text, "b.toml"))
+    changed = load_protocol(
+        write_protocol(mutate(paper_text, "alpha_max = 0.7", "alpha_max = 0.6"), "c.toml")
+    )
+    assert commented.hash == base.hash
+    assert changed.hash != base.hash
+
+
+def test_missing_controller_tables_take_ngsc_defaults(paper_text, write_protocol) -> None:
+    start = paper_text.index("[controllers.fisher]")
+    end = paper_text.index("[controllers.beliefs]")
+    pf = load_protocol(write_protocol(paper_text[:start] + paper_text[end:]))
+    assert pf.protocol.controllers.params().fisher == ngsc.FisherParams()
+
+
+# (description, old text, new text, what the one-line error must name)
+BAD_FILES = [
+    ("missing field", "participants = 16\n", "", "design.participants: required field"),
+    ("wrong type", "control_rate_hz = 30.0", 'control_rate_hz = "30"', "timing.control_rate_hz"),
+    ("bool for int", "participants = 16", "participants = true", "design.participants"),
+    ("unknown method", '"LB", "OA"]', '"LB", "XX"]', "design.methods: unknown method 'XX'"),
+    ("duplicate method", '"LB", "OA"]', '"LB", "DC"]', "design.methods: duplicate method 'DC'"),
+    (
+        "duplicate environment",
+        '["E1", "E2", "E3", "E4"]',
+        '["E1", "E2", "E2", "E4"]',
+        "design.environments: duplicate environment 'E2'",
+    ),
+    ("unknown environment", '"E3", "E4"]', '"E3", "E9"]', "design.environments[3]"),
+    ("negative rate", "control_rate_hz = 30.0", "control_rate_hz = -30.0", "control_rate_hz"),
+    ("zero timeout", "trial_timeout_s = 60.0", "trial_timeout_s = 0", "timing.trial_timeout_s"),
+    ("malformed TOML", "sets = 3", "sets = = 3", "TOML syntax"),
+    ("unknown field", "control_rate_hz = 30.0", "control_rate_hz = 30.0\nrate = 1", "timing.rate"),
+    ("missing label", 'OA = "Mode D"\n', "", "labels: no label for method OA"),
+    ("label reveals", 'NG = "Mode B"', 'NG = "ng mode"', "labels.NG"),
+    ("duplicate label", 'NG = "Mode B"', 'NG = "Mode A"', "labels.NG"),
+    ("axes collide", "wz = { axis = 2", "wz = { axis = 1", "joystick: vy and wz both use axis 1"),
+    ("ngsc range", "n_samples = 48", "n_samples = 2", "controllers.fisher: n_samples"),
+    ("belief method", 'method = "distance"', 'method = "bayes"', "controllers.beliefs.method"),
+    ("bad version", 'version = "1.0.0"', 'version = "one"', "version"),
+    ("negative seed", "seed = 2020", "seed = -1", "seed"),
+    ("inline overlap", "x_m = 0.36, y_m = 0.34", "x_m = 0.29, y_m = 0.21", "environments[0]"),
+    ("misspelled section", "[practice]", "[practise]", "practice: required field is missing"),
+]
+
+
+@pytest.mark.parametrize(("what", "old", "new", "names"), BAD_FILES, ids=[b[0] for b in BAD_FILES])
+def test_bad_protocol_is_one_line_naming_the_field(
+    what, old, new, names, paper_text, write_protocol
+) -> None:
+    path = write_protocol(mutate(paper_text, old, new))
+    with pytest.raises(ProtocolError) as info:
+        load_protocol(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(f"{path}: ")
+    assert names in message
+
+    result = CliRunner().invoke(app, ["schedule", "--protocol", str(path), "--csv", "x.csv"])
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and names in lines[0]
+    assert result.stdout == ""
+
+
+def test_missing_and_non_utf8_files(tmp_path) -> None:
+    with pytest.raises(ProtocolError, match="file not found"):
+        load_protocol(tmp_path / "nope.toml")
+    latin = tmp_path / "latin.toml"
+    latin.write_bytes(b'name = "caf\xe9"\n')
+    with pytest.raises(ProtocolError, match="not UTF-8"):
+        load_protocol(latin)
+    result = CliRunner().invoke(app, ["init", "--protocol", str(tmp_path / "nope.toml")])
+    assert result.exit_code == 2
+    assert "file not found" in result.stderr
