@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -24,6 +25,19 @@ class Case:
     context: StepContext
 
 
+@functools.cache
+def environment_pool(seed: int, size: int = 100) -> tuple[Environment, ...]:
+    """``size`` random valid environments, sampled once per seed and shared by the sweeps."""
+    rng = np.random.default_rng(seed)
+    return tuple(sample_environment(rng) for _ in range(size))
+
+
+def random_environment(rng: np.random.Generator, seed: int = 0) -> Environment:
+    """One environment of the pool, chosen by ``rng``."""
+    pool = environment_pool(seed)
+    return pool[int(rng.integers(len(pool)))]
+
+
 def random_cases(
     seed: int, n: int = N_CASES, min_obstacle_distance_m: float = 0.0
 ) -> Iterator[Case]:
@@ -31,7 +45,7 @@ def random_cases(
     rng = np.random.default_rng(seed)
     made = 0
     while made < n:
-        env = sample_environment(rng)
+        env = random_environment(rng, seed)
         p = rng.uniform(0.0, 0.5, size=2)
         if signed_distance(p, env.obstacle) <= min_obstacle_distance_m:
             continue

@@ -20,13 +20,12 @@ from ngsc.fisher import FisherParams
 from ngsc.geometry import (
     STUDY_ENVIRONMENTS,
     TABLE_WORKSPACE,
-    sample_environment,
     signed_distance,
     signed_distance_gradient,
 )
 from ngsc.policy import AnalyticExpert
 
-from .cases import N_CASES, random_cases
+from .cases import N_CASES, random_cases, random_environment
 
 EXPERT = AnalyticExpert()
 
@@ -88,7 +87,7 @@ def test_single_goal_authority_grows_with_distance_from_the_goal():
     radii = np.array([0.075, 0.1, 0.13, 0.16, 0.2, 0.25, 0.3, 0.4])
     cases = grew = 0
     while cases < N_CASES // 4:  # 250 rays, each 3 to 8 states
-        env = sample_environment(rng)
+        env = random_environment(rng)
         goal = env.place.center if rng.random() < 0.5 else env.target.center
         points = goal + radii[:, None] * unit(rng.uniform(-math.pi, math.pi))
         ok = TABLE_WORKSPACE.contains(points) & (signed_distance(points, env.obstacle) > 0.14)
@@ -108,7 +107,7 @@ def test_component_toward_the_obstacle_is_attenuated_within_5_cm():
     rng = np.random.default_rng(14)
     ratios = []
     while len(ratios) < N_CASES:
-        env = sample_environment(rng)
+        env = random_environment(rng)
         d = rng.uniform(0.0, 0.05)
         p = env.obstacle.center + (env.obstacle.radius_m + d) * unit(rng.uniform(-math.pi, math.pi))
         if not TABLE_WORKSPACE.contains(p):
@@ -137,7 +136,7 @@ def test_uncertain_beliefs_over_two_directions_give_a_rounder_F_inv():
     rng = np.random.default_rng(15)
     cases = 0
     while cases < N_CASES:
-        env = sample_environment(rng)
+        env = random_environment(rng)
         p = rng.uniform(0.02, 0.48, 2)
         r1 = rng.uniform(0.075, 0.15)
         r2 = r1 * rng.uniform(0.8, 1.25)
@@ -225,7 +224,7 @@ def test_oa_never_moves_closer_to_the_obstacle_than_the_user_would():
     dt = 1 / 30
     attenuated = 0
     for _ in range(N_CASES):
-        env = sample_environment(rng)
+        env = random_environment(rng)
         d = rng.uniform(0.0, 0.06)
         p = env.obstacle.center + (env.obstacle.radius_m + d) * unit(rng.uniform(-math.pi, math.pi))
         a_h = np.array([*(rng.uniform(0.01, 0.2) * unit(rng.uniform(-math.pi, math.pi))), 0.0])

@@ -31,25 +31,28 @@ def test_expert_at_the_goal_stands_still_and_keeps_its_heading():
 
 
 def test_expert_reaches_goals_around_the_obstacle():
-    """Following the field at 0.1 m/s and 30 Hz reaches the goal without touching the pole."""
+    """Following the field at 0.1 m/s and 30 Hz reaches the goal without touching the pole.
+
+    200 random environments rolled out together, one batched policy call per step.
+    """
     rng = np.random.default_rng(3)
+    envs = [sample_environment(rng) for _ in range(200)]
+    obstacles = np.array([e.obstacle.center for e in envs])
+    goals = np.array([e.target.center for e in envs])
+    p = np.array([e.start.position for e in envs])
+    reached = np.zeros(len(envs), dtype=bool)
+    closest = np.full(len(envs), np.inf)
     expert = AnalyticExpert()
-    reached = 0
-    n = 200
-    for _ in range(n):
-        env = sample_environment(rng)
-        p = env.start.position
-        goal = env.target.center
-        closest = np.inf
-        for _step in range(1800):
-            a = expert.actions(make_states(p[None], 0.0, env.obstacle.center, goal))[0]
-            p = p + a[:2] * 0.1 / 30.0
-            closest = min(closest, float(signed_distance(p, env.obstacle)))
-            if np.linalg.norm(p - goal) < 0.01:
-                reached += 1
-                break
-        assert closest > 0.0
-    assert reached == n
+    for _step in range(1800):
+        a = expert.actions(make_states(p, 0.0, obstacles, goals))
+        p = np.where(reached[:, None], p, p + a[:, :2] * 0.1 / 30.0)
+        d = [signed_distance(q, e.obstacle) for q, e in zip(p, envs, strict=True)]
+        closest = np.minimum(closest, d)
+        reached |= np.linalg.norm(p - goals, axis=1) < 0.01
+        if reached.all():
+            break
+    assert reached.all(), np.flatnonzero(~reached)
+    assert closest.min() > 0.0
 
 
 @pytest.mark.parametrize(
