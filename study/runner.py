@@ -111,13 +111,15 @@ class TrialRunner(Protocol):
 _REQUIRED_FLOATS = ("t_s", "x_m", "y_m", "yaw_rad", "alpha", "obstacle_distance_m")
 
 
-def _floats(name: str, values: Sequence[float] | np.ndarray, n: int) -> list[float]:
-    out = [float(v) for v in np.asarray(values, dtype=float).reshape(-1)]
-    if len(out) != n:
+def _floats(name: str, values: Any, n: int | None) -> list[float]:
+    try:
+        out = [float(v) for v in values]
+    except TypeError:  # nested (a 2x2 matrix) or a numpy array of another shape
+        out = [float(v) for v in np.asarray(values, dtype=float).reshape(-1)]
+    if n is not None and len(out) != n:
         raise ValueError(f"sample {name} needs {n} values, got {len(out)}")
-    for v in out:
-        if not math.isfinite(v):
-            raise ValueError(f"sample {name} must be finite, got {out}")
+    if not all(map(math.isfinite, out)):
+        raise ValueError(f"sample {name} must be finite, got {out}")
     return out
 
 
@@ -181,7 +183,7 @@ class TrialRecorder:
         cvx, cvy, cwz = _floats("command", command, 3)
         robot = [None] * 4 if robot_action is None else _floats("robot_action", robot_action, 4)
         fxx, fxy, _fyx, fyy = _floats("f_inv", f_inv, 4)
-        b = _floats("beliefs", beliefs, len(np.asarray(beliefs).reshape(-1)))
+        b = _floats("beliefs", beliefs, None)
         row = {
             "trial_id": self.trial_id,
             "step": len(self.samples),
@@ -298,9 +300,10 @@ class TrialRecorder:
             )
         except Exception as e:
             path = self._rescue(final)
+            cause = getattr(e, "orig", None) or e  # the driver's error, not the SQL and rows
+            what = " ".join(f"{type(cause).__name__}: {cause}".split())
             raise StorageError(
-                f"trial {self.trial_id} could not be written ({type(e).__name__}: {e});"
-                f" its data is saved in {path}"
+                f"trial {self.trial_id} could not be written ({what}); its data is saved in {path}"
             ) from e
         self.closed = True
         return new_id
@@ -338,8 +341,8 @@ class ScriptedRunner:
     """
 
     faults: dict[int, tuple[FaultKind, int]] = field(default_factory=dict)
-    #: speed as a fraction of the joystick's maximum
-    speed_fraction: float = 1.0
+    #: speed as a multiple of the joystick's maximum (fast by default: short synthetic trials)
+    speed_fraction: float = 4.0
     name: str = "scripted"
     opened: bool = False
     log: list[int] = field(default_factory=list)

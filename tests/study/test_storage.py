@@ -1,0 +1,240 @@
+"""The database: pragmas, schema version, read-only final rows, atomic attempt writes, rescue."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+
+import pytest
+import sqlalchemy
+from sqlalchemy import select, text
+from sqlalchemy.orm import Session
+
+from study import storage
+from study.errors import SchemaVersionError, StorageError
+from study.runner import TrialOutcome, TrialRecorder
+from study.storage import Trial
+
+
+def _first_trial(engine) -> Trial:
+    with Session(engine) as s:
+        return s.scalars(select(Trial).order_by(Trial.id)).first()
+
+
+def _sample(rec: TrialRecorder, step: int, phase: str = "pick") -> None:
+    rec.sample(
+        t_s=step / 30,
+        phase=phase,
+        pose=(0.1, 0.2, 0.3),
+        user=(0.05, 0.0, 0.1),
+        command=(0.04, 0.01, 0.1),
+        robot_action=(1.0, 0.0, 0.0, 1.0),
+        alpha=0.25,
+        f_inv=((0.8, 0.1), (0.1, 0.9)),
+        beliefs=(0.7, 0.3),
+        grasped=False,
+        obstacle_distance_m=0.12,
+        loop_period_s=None if step == 0 else 1 / 30,
+        extras={"attenuation": 0.5},
+    )
+
+
+def test_sqlite_pragmas_and_schema_version(study_db) -> None:
+    db, _ = study_db
+    engine = storage.open_engine(db)
+    with engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+        version = conn.execute(
+            select(storage.Meta.value).where(storage.Meta.key == "schema_version")
+        ).scalar()
+        assert version == str(storage.SCHEMA_VERSION)
+        names = {r[0] for r in conn.exec_driver_sql("SELECT name FROM sqlite_master")}
+    assert {"meta", "studies", "protocols", "environments", "participants", "trials"} <= names
+    assert {"samples", "events"} <= names
+
+
+def test_other_schema_version_is_refused(study_db) -> None:
+    db, _ = study_db
+    with sqlite3.connect(db) as conn:
+        conn.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
+    with pytest.raises(SchemaVersionError, match=r"schema version 99.*reads version 1"):
+        storage.open_engine(db)
+
+
+def test_missing_and_foreign_databases_are_refused(tmp_path) -> None:
+    with pytest.raises(StorageError, match="no study database"):
+        storage.open_engine(tmp_path / "missing.db")
+    other = tmp_path / "other.db"
+    with sqlite3.connect(other) as conn:
+        conn.execute("CREATE TABLE things (x)")
+    with pytest.raises(StorageError, match="not a study database"):
+        storage.open_engine(other)
+    with pytest.raises(StorageError, match="not empty"):
+        storage.create_schema(storage.make_engine(other))
+
+
+def test_environments_table_draws_the_scene(study_db, paper) -> None:
+    db, _ = study_db
+    engine = storage.open_engine(db)
+    with engine.connect() as conn:
+        query = select(storage.EnvironmentRecord.name, storage.EnvironmentRecord.spec)
+        rows = {name: spec for name, spec in conn.execute(query)}
+    assert set(rows) == {"E1", "E2", "E3", "E4", "practice"}
+    e1 = json.loads(rows["E1"])
+    env = paper.protocol.environment("E1")
+    assert e1["obstacle"]["x_m"] == env.obstacle.x_m
+    assert e1["start"] == {"x_m": env.start.x_m, "y_m": env.start.y_m, "yaw_rad": env.start.yaw_rad}
+    assert len(e1["objects"]) == len(env.objects) and e1["target_index"] == env.target_index
+
+
+def test_finished_attempt_commits_samples_events_outcome_together(study_db) -> None:
+    db, _ = study_db
+    engine = storage.open_engine(db)
+    trial = _first_trial(engine)
+    storage.mark_running(
+        engine,
+        trial.id,
+        runner="test",
+        protocol_hash=trial.participant_id and _hash(engine),
+        started_at=storage.utcnow(),
+    )
+    rec = TrialRecorder(engine, trial.id)
+    for step in range(50):
+        _sample(rec, step)
+    rec.event("grasp", 1.0)
+    rec.finish(TrialOutcome("success", 1.5))
+    with Session(engine) as s:
+        done = s.get(Trial, trial.id)
+        assert (done.status, done.outcome, done.success, done.n_samples) == (
+            "completed",
+            "success",
+            True,
+            50,
+        )
+        assert done.duration_s == 1.5 and done.ended_at is not None
+        samples = s.scalars(select(storage.Sample).where(storage.Sample.trial_id == trial.id)).all()
+        assert [x.step for x in samples] == list(range(50))
+        assert json.loads(samples[0].beliefs) == [0.7, 0.3]
+        assert samples[0].loop_period_s is None and samples[1].loop_period_s == pytest.approx(
+            1 / 30
+        )
+        assert samples[3].robot_rot_sin == 1.0 and samples[3].f_inv_xy == 0.1
+    with pytest.raises(StorageError, match="already written"):
+        rec.finish(TrialOutcome("success", 1.5))
+
+
+def _hash(engine) -> str:
+    with Session(engine) as s:
+        return storage.get_study(s).protocol_hash
+
+
+def test_completed_and_aborted_rows_are_read_only(study_db) -> None:
+    db, _ = study_db
+    engine = storage.open_engine(db)
+    trial = _first_trial(engine)
+    storage.mark_running(
+        engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=storage.utcnow()
+    )
+    TrialRecorder(engine, trial.id).finish(TrialOutcome("timeout", None))
+    with pytest.raises(sqlalchemy.exc.IntegrityError, match="read-only"), engine.begin() as conn:
+        conn.execute(text("UPDATE trials SET outcome = 'success' WHERE id = :i"), {"i": trial.id})
+    with pytest.raises(StorageError, match="not planned"):
+        storage.mark_running(
+            engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=storage.utcnow()
+        )
+
+
+def test_only_one_live_attempt_per_scheduled_trial(study_db) -> None:
+    db, _ = study_db
+    engine = storage.open_engine(db)
+    trial = _first_trial(engine)
+    with pytest.raises(sqlalchemy.exc.IntegrityError), engine.begin() as conn:
+        conn.execute(
+            text(
+                "INSERT INTO trials (participant_id, schedule_index, set_index, episode_index,"
+                " block_index, method, method_label, environment, practice, attempt, status,"
+                " controller_seed) SELECT participant_id, schedule_index, set_index,"
+                " episode_index, block_index, method, method_label, environment, practice, 2,"
+                " 'planned', controller_seed FROM trials WHERE id = :i"
+            ),
+            {"i": trial.id},
+        )
+
+
+def test_aborted_attempt_keeps_its_samples_and_plans_the_next(study_db) -> None:
+    db, _ = study_db
+    engine = storage.open_engine(db)
+    trial = _first_trial(engine)
+    storage.mark_running(
+        engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=storage.utcnow()
+    )
+    rec = TrialRecorder(engine, trial.id)
+    for step in range(5):
+        _sample(rec, step)
+    new_id = rec.abort("joystick disconnected")
+    with Session(engine) as s:
+        old, new = s.get(Trial, trial.id), s.get(Trial, new_id)
+        assert (old.status, old.reason, old.n_samples) == ("aborted", "joystick disconnected", 5)
+        assert (new.status, new.attempt, new.schedule_index) == ("planned", 2, old.schedule_index)
+        kinds = s.scalars(
+            select(storage.Event.kind).where(storage.Event.trial_id == trial.id)
+        ).all()
+        assert kinds == ["abort"]
+
+
+def test_a_failing_write_changes_nothing_and_rescues_the_buffer(study_db, tmp_path) -> None:
+    db, _ = study_db
+    engine = storage.open_engine(db)
+    trial = _first_trial(engine)
+    storage.mark_running(
+        engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=storage.utcnow()
+    )
+    rec = TrialRecorder(engine, trial.id, rescue_dir=tmp_path / "rescue")
+    for step in range(10):
+        _sample(rec, step)
+    rec.samples.append(dict(rec.samples[-1]))  # a duplicate step: the insert must fail
+    with pytest.raises(StorageError, match=r"could not be written.*saved in"):
+        rec.finish(TrialOutcome("success", 1.0))
+    with Session(engine) as s:
+        assert s.get(Trial, trial.id).status == "running"
+        n = s.scalar(select(sqlalchemy.func.count()).select_from(storage.Sample))
+        assert n == 0
+    (saved,) = (tmp_path / "rescue").iterdir()
+    payload = json.loads(saved.read_text())
+    assert len(payload["samples"]) == 11 and payload["final"]["status"] == "completed"
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("pose", (float("nan"), 0.0, 0.0), "pose must be finite"),
+        ("phase", "carry", "phase"),
+        ("f_inv", ((1.0, 0.0),), "f_inv needs 4 values"),
+        ("obstacle_distance_m", float("inf"), "obstacle_distance_m must be finite"),
+    ],
+)
+def test_bad_samples_are_refused_when_recorded(study_db, field, value, match) -> None:
+    db, _ = study_db
+    engine = storage.open_engine(db)
+    rec = TrialRecorder(engine, _first_trial(engine).id)
+    good = dict(
+        t_s=0.0,
+        phase="pick",
+        pose=(0, 0, 0),
+        user=(0, 0, 0),
+        command=(0, 0, 0),
+        robot_action=None,
+        alpha=0.0,
+        f_inv=((1, 0), (0, 1)),
+        beliefs=(1.0,),
+        grasped=False,
+        obstacle_distance_m=0.1,
+        loop_period_s=None,
+    )
+    good[field] = value
+    with pytest.raises(ValueError, match=match):
+        rec.sample(**good)
+    assert rec.samples == []
+    with pytest.raises(ValueError, match="event kind"):
+        rec.event("explode")
