@@ -315,28 +315,15 @@ def status(db: DbOption = DEFAULT_DB) -> None:
     if not st.aborted:
         console.print("no aborted attempts")
         return
-    aborted = Table(
-        "participant",
-        "trial",
-        "attempt",
-        "label",
-        "environment",
-        "ended (UTC)",
-        "reason",
-        title="aborted attempts",
-    )
+    # One line per attempt: reasons are long, and a table would wrap them out of shape.
+    console.print(f"aborted attempts ({len(st.aborted)}):")
     for a in st.aborted:
-        ended = a.ended_at.isoformat(sep=" ", timespec="seconds") if a.ended_at else ""
-        aborted.add_row(
-            a.code,
-            str(a.schedule_index),
-            str(a.attempt),
-            a.method_label,
-            a.environment,
-            ended,
-            a.reason,
+        ended = a.ended_at.isoformat(sep=" ", timespec="seconds") if a.ended_at else "?"
+        console.print(
+            f"  {a.code} trial {a.schedule_index} attempt {a.attempt} ({a.method_label},"
+            f" {a.environment}), ended {ended} UTC: {a.reason}",
+            markup=False,
         )
-    console.print(aborted)
 
 
 @app.command()
