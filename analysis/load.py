@@ -39,6 +39,7 @@ import sqlalchemy as sa
 from analysis.errors import SchemaError
 
 PARTICIPANT_COLUMNS: tuple[str, ...] = ("id", "code", "study_id")
+PARTICIPANT_OPTIONAL_COLUMNS: tuple[str, ...] = ("simulated",)
 TRIAL_COLUMNS: tuple[str, ...] = (
     "id",
     "participant_id",
@@ -55,7 +56,14 @@ TRIAL_COLUMNS: tuple[str, ...] = (
     "duration_s",
 )
 # Optional trial columns: read when present.
-TRIAL_OPTIONAL_COLUMNS: tuple[str, ...] = ("schedule_index", "method_label", "started_at")
+TRIAL_OPTIONAL_COLUMNS: tuple[str, ...] = (
+    "schedule_index",
+    "block_index",
+    "method_label",
+    "started_at",
+    "n_samples",
+    "runner",
+)
 SAMPLE_COLUMNS: tuple[str, ...] = (
     "trial_id",
     "step",
@@ -93,6 +101,7 @@ class StudyData:
     samples: pd.DataFrame
     environments: pd.DataFrame
     source: str
+    schema_version: str | None = None
 
 
 def make_engine(db: str | sa.Engine) -> sa.Engine:
@@ -130,6 +139,7 @@ def load_study(
     engine = make_engine(db)
     meta = sa.MetaData()
     meta.reflect(engine, only=lambda name, _: name in _TABLES)
+    schema_version = None
     participants_t = _table(meta, "participants", PARTICIPANT_COLUMNS)
     trials_t = _table(meta, "trials", TRIAL_COLUMNS)
     samples_t = _table(meta, "samples", SAMPLE_COLUMNS)
@@ -139,10 +149,17 @@ def load_study(
     trial_cols += [trials_t.c[c] for c in TRIAL_OPTIONAL_COLUMNS if c in trials_t.c]
     analysed = sa.and_(trials_t.c.status == "completed", trials_t.c.practice == sa.false())
 
+    participant_cols = [participants_t.c[c] for c in PARTICIPANT_COLUMNS]
+    participant_cols += [
+        participants_t.c[c] for c in PARTICIPANT_OPTIONAL_COLUMNS if c in participants_t.c
+    ]
     with engine.connect() as conn:
-        participants = pd.read_sql(
-            sa.select(*[participants_t.c[c] for c in PARTICIPANT_COLUMNS]), conn
-        )
+        if "meta" in meta.tables:
+            meta_t = meta.tables["meta"]
+            schema_version = conn.execute(
+                sa.select(meta_t.c.value).where(meta_t.c.key == "schema_version")
+            ).scalar_one_or_none()
+        participants = pd.read_sql(sa.select(*participant_cols), conn)
         trials = pd.read_sql(sa.select(*trial_cols).order_by(trials_t.c.id), conn)
         environments = pd.read_sql(
             sa.select(*[environments_t.c[c] for c in ENVIRONMENT_COLUMNS]), conn
@@ -166,6 +183,8 @@ def load_study(
     if len(unknown):
         raise SchemaError(f"trials refer to participant ids not in 'participants': {list(unknown)}")
     trials["participant"] = trials["participant"].astype(str)
+    if "simulated" in participants:
+        participants["simulated"] = _to_bool(participants["simulated"])
     trials["practice"] = _to_bool(trials["practice"])
     trials["success"] = _to_bool(trials["success"])
     trials["duration_s"] = pd.to_numeric(trials["duration_s"], errors="coerce").astype(float)
@@ -184,10 +203,11 @@ def load_study(
         samples=samples,
         environments=environments,
         source=engine.url.render_as_string(hide_password=True),
+        schema_version=schema_version,
     )
 
 
-_TABLES = frozenset({"participants", "trials", "samples", "environments"})
+_TABLES = frozenset({"meta", "participants", "trials", "samples", "environments"})
 
 
 def _read_samples(

@@ -34,7 +34,8 @@ participants_table = sa.Table(
     sa.Column("id", sa.Integer, primary_key=True),
     sa.Column("code", sa.String, nullable=False),
     sa.Column("protocol_hash", sa.String),
-    sa.Column("study_id", sa.String),
+    sa.Column("study_id", sa.Integer),
+    sa.Column("simulated", sa.Boolean),
 )
 trials_table = sa.Table(
     "trials",
@@ -56,6 +57,8 @@ trials_table = sa.Table(
     sa.Column("started_at", sa.String),
     sa.Column("ended_at", sa.String),
     sa.Column("duration_s", sa.Float),
+    sa.Column("n_samples", sa.Integer),
+    sa.Column("runner", sa.String),
 )
 samples_table = sa.Table(
     "samples",
@@ -100,7 +103,7 @@ environments_table = sa.Table(
     "environments",
     metadata,
     sa.Column("id", sa.Integer, primary_key=True),
-    sa.Column("study_id", sa.String),
+    sa.Column("study_id", sa.Integer),
     sa.Column("name", sa.String),
     sa.Column("spec", sa.Text),
 )
@@ -147,7 +150,8 @@ class SyntheticConfig:
     )
     timeout_rate: float = 0.02
     aborted_rate: float = 0.01
-    study_id: str = "synthetic"
+    study_id: int = 1
+    control_rate_hz: float = CONTROL_RATE_HZ
 
 
 def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[str, pd.DataFrame]:
@@ -160,6 +164,7 @@ def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[s
             "code": [f"P{i:02d}" for i in range(1, config.n_participants + 1)],
             "protocol_hash": "synthetic",
             "study_id": config.study_id,
+            "simulated": True,
         }
     )
     trial_rows: list[dict[str, object]] = []
@@ -167,6 +172,7 @@ def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[s
     trial_id = 0
     for pid in participants["id"]:
         skill = rng.normal(1.0, 0.15)
+        compliance = {m: max(0.2, rng.normal(1.0, 0.2)) for m in config.methods}
         schedule_index = 0
         for set_index in range(1, config.n_sets + 1):
             episodes = [(m, e) for m in config.methods for e in config.environments]
@@ -191,8 +197,9 @@ def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[s
                 if timeout:
                     duration = 60.0
                 samples = _trajectory(
-                    rng, trial_id, specs[env], duration, config.detour_m[method],
-                    config.disagreement_rad[method], timeout,
+                    rng, trial_id, specs[env], duration, config.control_rate_hz,
+                    config.detour_m[method],
+                    config.disagreement_rad[method] * compliance[method], timeout,
                 )  # fmt: skip
                 sample_blocks.append(samples)
                 trial_rows.append(
@@ -202,6 +209,7 @@ def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[s
                         not timeout, duration,
                     )
                 )  # fmt: skip
+                trial_rows[-1]["n_samples"] = len(samples)
                 schedule_index += 1
     environments = pd.DataFrame(
         {
@@ -252,6 +260,8 @@ def _trial_row(
         "started_at": None,
         "ended_at": None,
         "duration_s": duration_s,
+        "n_samples": None,
+        "runner": "synthetic",
     }
 
 
@@ -260,6 +270,7 @@ def _trajectory(
     trial_id: int,
     spec: dict[str, object],
     duration_s: float,
+    rate_hz: float,
     detour_m: float,
     disagreement_rad: float,
     timeout: bool,
@@ -277,7 +288,7 @@ def _trajectory(
         ]
     )
     n_idle = int(rng.integers(3, 15))  # steps before the first input
-    n = max(int(round(duration_s * CONTROL_RATE_HZ)), 10)
+    n = max(round(duration_s * rate_hz), 10)
     s = np.linspace(0.0, 2.0, n)
     seg = np.minimum(s.astype(int), 1)
     frac = s - seg
@@ -296,7 +307,7 @@ def _trajectory(
         path = path[: n // 2].repeat(2, axis=0)[:n]
     path = np.clip(path, 0.0, 0.5)
     path = np.vstack([np.repeat(path[:1], n_idle, axis=0), path])
-    velocity = np.gradient(path, axis=0) * CONTROL_RATE_HZ
+    velocity = np.gradient(path, axis=0) * rate_hz
     user = velocity.copy()
     user[:n_idle] = 0.0
     angle = rng.normal(disagreement_rad, 0.08 * disagreement_rad + 1e-9, size=len(path))
@@ -314,7 +325,7 @@ def _trajectory(
         {
             "trial_id": trial_id,
             "step": steps,
-            "t_s": steps / CONTROL_RATE_HZ,
+            "t_s": steps / rate_hz,
             "phase": np.where(steps < half, "pick", "place"),
             "x_m": path[:, 0],
             "y_m": path[:, 1],
@@ -327,24 +338,42 @@ def _trajectory(
             "cmd_wz": 0.0,
             "grasped": steps >= half,
             "obstacle_distance_m": obstacle_distance,
-            "loop_period_s": 1.0 / CONTROL_RATE_HZ,
+            "loop_period_s": 1.0 / rate_hz,
         }
     )
 
 
 def write_tables(db: str | sa.Engine, tables: dict[str, pd.DataFrame]) -> sa.Engine:
-    """Create the schema in ``db`` and insert the given DataFrames; return the Engine."""
+    """Create the schema in ``db`` and insert the given DataFrames; return the Engine.
+
+    Rows go through the DBAPI cursor's ``executemany`` with plain tuples:
+    SQLAlchemy's per-row dicts take ten times longer for 350,000 samples.
+    """
     engine = db if isinstance(db, sa.Engine) else sa.create_engine(db)
     metadata.create_all(engine)
+    marker = {"qmark": "?", "format": "%s", "pyformat": "%s"}.get(engine.dialect.paramstyle)
+    if marker is None:
+        raise ValueError(f"unsupported DBAPI paramstyle {engine.dialect.paramstyle!r}")
     order = ("participants", "environments", "trials", "samples", "events")
     with engine.begin() as conn:
+        cursor = conn.connection.dbapi_connection.cursor()  # type: ignore[union-attr]
         for name in order:
             if name not in tables or tables[name].empty:
                 continue
             frame = tables[name]
-            table = metadata.tables[name]
-            records = frame.astype(object).where(frame.notna(), None).to_dict("records")
-            conn.execute(table.insert(), records)
+            cols = [c for c in frame.columns if c in metadata.tables[name].c]
+            sql = (
+                f"INSERT INTO {name} ({', '.join(cols)}) "
+                f"VALUES ({', '.join([marker] * len(cols))})"
+            )
+            columns = []
+            for c in cols:
+                values = frame[c].tolist()  # Python scalars
+                if frame[c].isna().any():
+                    values = [None if v is None or v != v else v for v in values]
+                columns.append(values)
+            cursor.executemany(sql, list(zip(*columns, strict=True)))
+        cursor.close()
     return engine
 
 

@@ -1,0 +1,104 @@
+"""The ``analyze`` command, ready to be registered on the ``study`` typer app.
+
+Wiring (in study/cli.py)::
+
+    from analysis.cli import analyze_command
+    app.command("analyze")(analyze_command)
+
+Use::
+
+    study analyze --db study.db --out report/ --by-set --by-environment \\
+        --exclude-participant "P07=did not follow the instructions" \\
+        --exclude-trial "123=joystick fault noted by the experimenter"
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from analysis.errors import Error
+from analysis.report import Exclusion, analyze
+
+
+def database_url(db: str) -> str:
+    """Return a SQLAlchemy URL for ``db``: a URL passes through, a path means a SQLite file."""
+    if "://" in db:
+        return db
+    path = Path(db)
+    if not path.is_file():
+        raise typer.BadParameter(f"database file not found: {db}", param_hint="--db")
+    return f"sqlite:///{path.resolve()}"
+
+
+def analyze_command(
+    db: Annotated[
+        str,
+        typer.Option("--db", help="Study database: a SQLite file or any SQLAlchemy URL."),
+    ] = "study.db",
+    out: Annotated[
+        Path,
+        typer.Option("--out", file_okay=False, help="Folder for the report (created)."),
+    ] = Path("report"),
+    by_set: Annotated[
+        bool, typer.Option("--by-set", help="Also break Table I and statistics down by set.")
+    ] = False,
+    by_environment: Annotated[
+        bool,
+        typer.Option("--by-environment", help="Also break them down by environment."),
+    ] = False,
+    exclude_participant: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--exclude-participant",
+            help='Leave a participant out, with the reason: "P07=reason". Repeatable.',
+        ),
+    ] = None,
+    exclude_trial: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--exclude-trial", help='Leave a trial out by id, with the reason: "123=reason".'
+        ),
+    ] = None,
+    failures: Annotated[
+        str,
+        typer.Option(
+            "--failures", help="Timed-out trials in the metrics: exclude (default) or include."
+        ),
+    ] = "exclude",
+    missing: Annotated[
+        str,
+        typer.Option(
+            "--missing",
+            help="Empty participant x method cells: mixedlm (mixed model, default) or refuse.",
+        ),
+    ] = "mixedlm",
+    progress: Annotated[
+        bool, typer.Option("--progress/--no-progress", help="Progress bar while loading.")
+    ] = True,
+) -> None:
+    """Write Table I, the ANOVA and post-hoc tables, the figures and report.md."""
+    try:
+        exclusions = [Exclusion.parse("participant", e) for e in exclude_participant or []]
+        exclusions += [Exclusion.parse("trial", e) for e in exclude_trial or []]
+        result = analyze(
+            database_url(db),
+            out,
+            by_set=by_set,
+            by_environment=by_environment,
+            exclusions=exclusions,
+            failures=failures,  # type: ignore[arg-type]
+            missing=missing,  # type: ignore[arg-type]
+            progress=progress,
+            echo=lambda msg: typer.echo(msg, err=msg.startswith("WARNING")),
+        )
+    except Error as e:
+        typer.echo(f"Error: {e}", err=True)
+        raise typer.Exit(code=1) from e
+    typer.echo(f"Report: {result.report_path}")
+
+
+app = typer.Typer(help="Analyse a study database.", add_completion=False)
+app.command("analyze")(analyze_command)

@@ -1,0 +1,535 @@
+"""``study analyze``: read a study database and write Table I, statistics, figures and report.md.
+
+Example::
+
+    from analysis.report import Exclusion, analyze
+    result = analyze("sqlite:///study.db", "report/",
+                     exclusions=[Exclusion("participant", "P07", "did not follow instructions")])
+    print(result.report_path.read_text())
+
+What is analysed: completed, non-practice trials. Aborted attempts
+(re-run as a new attempt) are counted and listed, never analysed; planned or
+running trials are counted as not run. Failed trials (timeouts) are counted
+per method and, by default (``failures="exclude"``), left out of the four
+continuous metrics, whose values at a timeout measure the time limit rather
+than the method; ``failures="include"`` keeps them. Every participant in
+the database is expected under every method: an empty participant x method
+cell is never dropped silently (see :mod:`analysis.stats`). Exclusions are
+explicit, with a reason, and listed in the report.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pandas as pd
+import sqlalchemy as sa
+
+from analysis import figures, tables
+from analysis.errors import AnalysisWarning, InvalidOptionError, NoDataError
+from analysis.load import StudyData, load_study
+from analysis.metrics import METRIC_LONG_NAMES, METRIC_UNITS, METRICS, trial_metrics
+from analysis.stats import MISSING_POLICIES, MetricStats, MissingPolicy, analyse_metric
+
+FailurePolicy = Literal["exclude", "include"]
+FAILURE_POLICIES: tuple[str, ...] = ("exclude", "include")
+METHOD_ORDER: tuple[str, ...] = ("DC", "NG", "LB", "OA")
+
+
+@dataclass(frozen=True)
+class Exclusion:
+    """A participant (by code) or a trial (by id) left out of the analysis, with the reason."""
+
+    kind: Literal["participant", "trial"]
+    target: str
+    reason: str
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("participant", "trial"):
+            raise InvalidOptionError(f"exclusion kind must be participant or trial, got {self.kind!r}")
+        if not self.reason.strip():
+            raise InvalidOptionError(f"exclusion of {self.kind} {self.target!r} needs a reason")
+
+    @classmethod
+    def parse(cls, kind: Literal["participant", "trial"], text: str) -> Exclusion:
+        """Parse ``'P03=reason'`` (or ``'17=reason'`` for a trial id)."""
+        target, sep, reason = text.partition("=")
+        if not sep or not target.strip() or not reason.strip():
+            raise InvalidOptionError(
+                f"exclusion must look like ID=reason (e.g. P03=left early), got {text!r}"
+            )
+        return cls(kind, target.strip(), reason.strip())
+
+
+@dataclass(frozen=True)
+class Breakdown:
+    """Table I and statistics of one subset (a set or an environment)."""
+
+    factor: str
+    level: str
+    table: pd.DataFrame
+    stats: dict[str, MetricStats]
+    files: list[Path]
+
+
+@dataclass
+class AnalysisResult:
+    """What :func:`analyze` computed and wrote."""
+
+    out_dir: Path
+    report_path: Path
+    files: list[Path]
+    warnings: list[str]
+    trial_metrics: pd.DataFrame
+    cell_means: pd.DataFrame
+    table_one: pd.DataFrame
+    stats: dict[str, MetricStats]
+    breakdowns: list[Breakdown] = field(default_factory=list)
+
+
+def analyze(
+    db_url: str | sa.Engine,
+    out_dir: str | Path,
+    *,
+    by_set: bool = False,
+    by_environment: bool = False,
+    exclusions: Sequence[Exclusion] = (),
+    failures: FailurePolicy = "exclude",
+    missing: MissingPolicy = "mixedlm",
+    progress: bool = False,
+    echo: Callable[[str], None] | None = None,
+) -> AnalysisResult:
+    """Analyse the study in ``db_url`` and write the report into ``out_dir``; return the result.
+
+    Writes ``table1.{md,tex,csv}``, ``anova.{md,csv}``, ``posthoc.{md,csv}``,
+    ``friedman.csv``, ``trial_metrics.csv``, ``cell_means.csv``, the four
+    ``boxplot_*.png``, ``trajectories_<env>.png`` per environment, optional
+    ``by_set/`` and ``by_environment/`` breakdowns, and ``report.md`` linking
+    exactly these files. Warnings (missing cells, exclusions) go to
+    ``echo`` (e.g. ``typer.echo``), to :mod:`warnings`, and into report.md.
+    """
+    if failures not in FAILURE_POLICIES:
+        raise InvalidOptionError(f"failures must be one of {FAILURE_POLICIES}, got {failures!r}")
+    if missing not in MISSING_POLICIES:
+        raise InvalidOptionError(f"missing must be one of {MISSING_POLICIES}, got {missing!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    say = echo or (lambda _msg: None)
+
+    study = load_study(db_url, progress=progress)
+    metrics = trial_metrics(study.trials, study.samples, study.environments)
+    if metrics.empty:
+        raise NoDataError(f"no completed, non-practice trials in {study.source}")
+    levels = _levels(metrics["method"])
+    subjects = sorted(study.participants["code"].astype(str))
+
+    notes: list[str] = []
+    metrics, subjects = _apply_exclusions(metrics, subjects, study, exclusions)
+    metrics["used"] = metrics["excluded_reason"].isna()
+    if failures == "exclude":
+        metrics["used"] &= metrics["success"]
+    no_samples = metrics["used"] & (metrics["n_samples"] == 0)
+    if no_samples.any():
+        notes.append(
+            f"{int(no_samples.sum())} completed trial(s) have no samples; their travel, "
+            "proximity and cosine values are empty: "
+            + ", ".join(map(str, metrics.loc[no_samples, "trial_id"]))
+        )
+    notes += _integrity_notes(study, metrics)
+    used = metrics[metrics["used"]]
+
+    cell_means = _cell_means(used, subjects, levels)
+    stats: dict[str, MetricStats] = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AnalysisWarning)  # re-emitted once below
+        for metric in METRICS:
+            stats[metric] = analyse_metric(
+                cell_means, metric, "method", "participant", levels=levels, missing=missing
+            )
+    for s in stats.values():
+        notes.extend(s.warnings)
+    table = tables.table_one(cell_means, levels=levels)
+
+    files: list[Path] = []
+    files += _write_tables(out, "", table, stats)
+    files.append(_write(out / "trial_metrics.csv", metrics.to_csv(index=False)))
+    files.append(_write(out / "cell_means.csv", cell_means.to_csv(index=False)))
+    files += figures.write_boxplots(cell_means, METRICS, out, levels=levels)
+    traj_paths = figures.write_trajectory_figures(
+        study.samples, used, study.environments, out, levels=levels
+    )
+    files += traj_paths
+
+    breakdowns: list[Breakdown] = []
+    for flag, factor, folder in (
+        (by_set, "set_index", "by_set"),
+        (by_environment, "environment", "by_environment"),
+    ):
+        if not flag:
+            continue
+        (out / folder).mkdir(exist_ok=True)
+        for level in sorted(used[factor].dropna().unique()):
+            part = used[used[factor] == level]
+            means = _cell_means(part, subjects, levels)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", AnalysisWarning)
+                sub_stats = {
+                    m: analyse_metric(means, m, levels=levels, missing=missing) for m in METRICS
+                }
+            sub_table = tables.table_one(means, levels=levels)
+            stem = f"{folder}/{factor.removesuffix('_index')}_{level}_"
+            sub_files = _write_tables(out, stem, sub_table, sub_stats)
+            files += sub_files
+            breakdowns.append(Breakdown(factor, str(level), sub_table, sub_stats, sub_files))
+            for s in sub_stats.values():
+                notes.extend(f"[{factor} = {level}] {w}" for w in s.warnings)
+
+    for note in notes:
+        warnings.warn(note, AnalysisWarning, stacklevel=2)
+        say(f"WARNING: {note}")
+
+    report_path = out / "report.md"
+    text = _report_text(
+        study, metrics, cell_means, table, stats, breakdowns, files, notes, exclusions,
+        failures, missing, levels, out,
+    )  # fmt: skip
+    _write(report_path, text)
+    say(f"Wrote {len(files) + 1} files to {out} (see {report_path})")
+    return AnalysisResult(
+        out_dir=out,
+        report_path=report_path,
+        files=files,
+        warnings=notes,
+        trial_metrics=metrics,
+        cell_means=cell_means,
+        table_one=table,
+        stats=stats,
+        breakdowns=breakdowns,
+    )
+
+
+def _integrity_notes(study: StudyData, metrics: pd.DataFrame) -> list[str]:
+    """Warnings about the data themselves: sample counts, synthetic runs, schema version."""
+    notes = []
+    t = study.trials.set_index("trial_id")
+    if "n_samples" in t:
+        expected = t.loc[metrics["trial_id"], "n_samples"].to_numpy(dtype=float)
+        found = metrics["n_samples"].to_numpy(dtype=float)
+        bad = np.isfinite(expected) & (expected != found)
+        if bad.any():
+            ids = ", ".join(map(str, metrics.loc[bad, "trial_id"].head(20)))
+            notes.append(
+                f"{int(bad.sum())} completed trial(s) have a different number of samples in "
+                f"'samples' than trials.n_samples says (first ids: {ids})"
+            )
+    if "runner" in t:
+        scripted = t.loc[metrics["trial_id"], "runner"].eq("scripted")
+        if scripted.any():
+            notes.append(
+                f"{int(scripted.sum())} analysed trial(s) were written by the 'scripted' runner "
+                "(synthetic test data, not participants)"
+            )
+    return notes
+
+
+def _levels(methods: pd.Series) -> list[str]:
+    present = set(methods.astype(str))
+    ordered = [m for m in METHOD_ORDER if m in present]
+    return ordered + sorted(present - set(ordered))
+
+
+def _apply_exclusions(
+    metrics: pd.DataFrame,
+    subjects: list[str],
+    study: StudyData,
+    exclusions: Sequence[Exclusion],
+) -> tuple[pd.DataFrame, list[str]]:
+    metrics = metrics.copy()
+    metrics["excluded_reason"] = pd.Series([None] * len(metrics), dtype=object)
+    known_trials = set(metrics["trial_id"].astype(str))
+    for ex in exclusions:
+        if ex.kind == "participant":
+            if ex.target not in subjects:
+                raise InvalidOptionError(
+                    f"cannot exclude participant {ex.target!r}: not in the database "
+                    f"(participants: {', '.join(subjects)})"
+                )
+            subjects = [s for s in subjects if s != ex.target]
+            mask = metrics["participant"] == ex.target
+        else:
+            if ex.target not in known_trials:
+                raise InvalidOptionError(
+                    f"cannot exclude trial {ex.target!r}: not a completed, non-practice trial id"
+                )
+            mask = metrics["trial_id"].astype(str) == ex.target
+        metrics.loc[mask & metrics["excluded_reason"].isna(), "excluded_reason"] = (
+            f"{ex.kind} {ex.target}: {ex.reason}"
+        )
+    return metrics, subjects
+
+
+def _cell_means(used: pd.DataFrame, subjects: Sequence[str], levels: Sequence[str]) -> pd.DataFrame:
+    """One row per participant x method: the four metric means and the trial count."""
+    index = pd.MultiIndex.from_product([list(subjects), list(levels)], names=["participant", "method"])
+    grouped = used.groupby(["participant", "method"])
+    means = grouped[list(METRICS)].mean().reindex(index)
+    counts = grouped.size().reindex(index).fillna(0).astype(int).rename("n_trials")
+    frame = pd.concat([means, counts], axis=1).reset_index()
+    return frame
+
+
+def _write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _write_tables(
+    out: Path, stem: str, table: pd.DataFrame, stats: dict[str, MetricStats]
+) -> list[Path]:
+    anova = pd.concat([s.anova for s in stats.values()], ignore_index=True)
+    posthoc = pd.concat([s.posthoc for s in stats.values()], ignore_index=True)
+    fried = pd.concat([s.friedman for s in stats.values()], ignore_index=True)
+    paths = [
+        _write(out / f"{stem}table1.md", tables.table_one_markdown(table) + "\n"),
+        _write(out / f"{stem}table1.tex", tables.table_one_latex(table)),
+        _write(out / f"{stem}table1.csv", tables.table_one_csv(table)),
+        _write(out / f"{stem}anova.md", _anova_markdown(anova) + "\n"),
+        _write(out / f"{stem}anova.csv", anova.to_csv(index=False)),
+        _write(out / f"{stem}posthoc.md", _posthoc_markdown(posthoc) + "\n"),
+        _write(out / f"{stem}posthoc.csv", posthoc.to_csv(index=False)),
+        _write(out / f"{stem}friedman.csv", fried.to_csv(index=False)),
+    ]
+    coefs = [s.mixed_coefficients for s in stats.values() if s.mixed_coefficients is not None]
+    if coefs:
+        paths.append(
+            _write(out / f"{stem}mixed_model.csv", pd.concat(coefs).to_csv(index=False))
+        )
+    return paths
+
+
+def fmt_p(p: float) -> str:
+    """Return a p-value as text: 'p < 0.0001' below that, else four decimals."""
+    if not np.isfinite(p):
+        return "p = n/a"
+    return "p < 0.0001" if p < 1e-4 else f"p = {p:.4f}"
+
+
+def _p_cell(p: object) -> str:
+    """A p-value for a table cell: '< 0.0001' or four decimals; empty if undefined."""
+    v = float(p)  # type: ignore[arg-type]
+    if not np.isfinite(v):
+        return ""
+    return "< 0.0001" if v < 1e-4 else f"{v:.4f}"
+
+
+def _num(x: object, digits: int = 2) -> str:
+    try:
+        v = float(x)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return str(x)
+    return "" if not np.isfinite(v) else f"{v:.{digits}f}"
+
+
+def _anova_markdown(anova: pd.DataFrame) -> str:
+    rows = []
+    for _, r in anova.iterrows():
+        rows.append(
+            {
+                "metric": r["metric"],
+                "test": r["test"],
+                "status": r["status"],
+                "n": _num(r["n_subjects"], 0),
+                "df": f"{_num(r['df1'], 0)}, {_num(r['df2'], 0)}".strip(", "),
+                "F / chi2": _num(r["F"] if np.isfinite(r["F"]) else r["chi2"]),
+                "p": _p_cell(r["p"]),
+                "Mauchly W (p)": f"{_num(r['mauchly_W'], 3)} ({_num(r['mauchly_p'], 3)})"
+                if np.isfinite(r["mauchly_W"])
+                else "",
+                "GG eps": _num(r["eps_gg"], 3),
+                "p (GG)": _p_cell(r["p_gg"]),
+                "ges": _num(r["ges"], 3),
+                "np2": _num(r["np2"], 3),
+                "note": r["note"],
+            }
+        )
+    return pd.DataFrame(rows).to_markdown(index=False, disable_numparse=True)
+
+
+def _posthoc_markdown(posthoc: pd.DataFrame) -> str:
+    frame = posthoc.assign(
+        **{
+            "mean_A": posthoc["mean_A"].map(lambda v: _num(v, 3)),
+            "mean_B": posthoc["mean_B"].map(lambda v: _num(v, 3)),
+            "T": posthoc["T"].map(lambda v: _num(v, 3)),
+            "dof": posthoc["dof"].map(lambda v: _num(v, 0)),
+            "p_unc": posthoc["p_unc"].map(_p_cell),
+            "p_holm": posthoc["p_holm"].map(_p_cell),
+            "hedges_g": posthoc["hedges_g"].map(lambda v: _num(v, 3)),
+        }
+    )
+    return frame.to_markdown(index=False, disable_numparse=True)
+
+
+def _sentence(metric: str, s: MetricStats) -> str:
+    """The numbers of one metric written out, e.g. 'F(3, 45) = 12.34, p < 0.0001, ...'."""
+    name = METRIC_LONG_NAMES[metric].capitalize()
+    parts = []
+    for _, r in s.anova.iterrows():
+        if r["status"] != "ok":
+            parts.append(f"Repeated-measures ANOVA refused: {r['note']}.")
+        elif r["test"] == "rm_anova":
+            parts.append(
+                f"Repeated-measures ANOVA: F({r['df1']:.0f}, {r['df2']:.0f}) = {r['F']:.2f}, "
+                f"{fmt_p(r['p'])}, generalized eta squared = {r['ges']:.3f} "
+                f"(partial eta squared = {r['np2']:.3f}); Mauchly's W = {r['mauchly_W']:.3f}, "
+                f"{fmt_p(r['mauchly_p'])}; Greenhouse-Geisser epsilon = {r['eps_gg']:.3f}, "
+                f"F({r['df1_gg']:.2f}, {r['df2_gg']:.2f}), corrected {fmt_p(r['p_gg'])}."
+            )
+        else:
+            parts.append(
+                f"Linear mixed model (random intercept per participant, REML, "
+                f"{r['n_subjects']:.0f} participants): Wald chi2({r['df1']:.0f}) = "
+                f"{r['chi2']:.2f}, {fmt_p(r['p'])}."
+            )
+    f = s.friedman.iloc[0]
+    if f["status"] == "ok":
+        parts.append(
+            f"Friedman chi2({f['dof']:.0f}) = {f['Q']:.2f}, {fmt_p(f['p'])}, "
+            f"Kendall's W = {f['kendall_W']:.3f}."
+        )
+    else:
+        parts.append(f"Friedman test refused: {f['note']}.")
+    sig = s.posthoc[s.posthoc["p_holm"] < 0.05]
+    if len(sig):
+        pairs = "; ".join(
+            f"{r['A']} vs {r['B']}: t({r['dof']:.0f}) = {r['T']:.2f}, Holm {fmt_p(r['p_holm'])}"
+            for _, r in sig.iterrows()
+        )
+        parts.append(f"Holm-corrected pairwise differences at 0.05: {pairs}.")
+    else:
+        parts.append("No Holm-corrected pairwise difference at 0.05.")
+    return f"**{name}** ({METRIC_UNITS[metric]}). " + " ".join(parts)
+
+
+def _link(path: Path, out: Path) -> str:
+    rel = path.relative_to(out).as_posix()
+    return f"[{rel}]({rel})"
+
+
+def _report_text(
+    study: StudyData,
+    metrics: pd.DataFrame,
+    cell_means: pd.DataFrame,
+    table: pd.DataFrame,
+    stats: dict[str, MetricStats],
+    breakdowns: list[Breakdown],
+    files: list[Path],
+    notes: list[str],
+    exclusions: Sequence[Exclusion],
+    failures: str,
+    missing: str,
+    levels: list[str],
+    out: Path,
+) -> str:
+    t = study.trials
+    main = t[~t["practice"].fillna(False).astype(bool)]
+    aborted = main[main["status"] == "aborted"]
+    not_run = main[main["status"].isin(["planned", "running"])]
+    n_part = len(study.participants)
+    lines = [
+        "# Study analysis",
+        "",
+        f"Database: `{study.source}`. Participants: {n_part}. Methods: {', '.join(levels)}.",
+        "",
+        "## Data",
+        "",
+        f"- Trial rows: {len(t)} ({int(t['practice'].fillna(False).sum())} practice, "
+        "not analysed).",
+        f"- Completed, non-practice trials: {len(metrics)}.",
+        f"- Aborted attempts: {len(aborted)} (kept in the database, re-run as a new attempt, "
+        "not analysed).",
+        f"- Planned or running trials never completed: {len(not_run)}.",
+    ]
+    counts = metrics.groupby("method").agg(
+        completed=("trial_id", "size"),
+        success=("success", "sum"),
+        timeout=("timeout", "sum"),
+        used=("used", "sum"),
+    )
+    counts["aborted_attempts"] = aborted.groupby("method").size()
+    counts = counts.reindex(levels).fillna(0).astype(int)
+    treatment = (
+        "left out of the four metrics (a timeout's duration is the time limit, not the "
+        "method's); they still count in the success rate"
+        if failures == "exclude"
+        else "kept in the four metrics (policy: include), durations at the time limit"
+    )
+    lines += [
+        f"- Failed trials (timeouts): {int(metrics['timeout'].sum())}, {treatment}.",
+        "",
+        "Trials per method (`used` = trials that enter the metrics):",
+        "",
+        counts.reset_index().to_markdown(index=False),
+        "",
+        "Unit of analysis: the mean of each participant under each method; Table I gives "
+        "the mean and SD (ddof 1) of those means over participants.",
+        "",
+        "## Exclusions",
+        "",
+    ]
+    if exclusions:
+        for ex in exclusions:
+            n = int((metrics["excluded_reason"].fillna("").str.startswith(
+                f"{ex.kind} {ex.target}:")).sum())  # fmt: skip
+            lines.append(f"- {ex.kind} {ex.target}: {ex.reason} ({n} trial(s) excluded)")
+    else:
+        lines.append("None.")
+    lines += ["", "## Warnings", ""]
+    lines += [f"> **Warning:** {n}" for n in notes] if notes else ["None."]
+    lines += [
+        "",
+        "## Table I",
+        "",
+        tables.table_one_markdown(table),
+        "",
+        "Files: " + ", ".join(_link(out / f"table1.{ext}", out) for ext in ("md", "tex", "csv")),
+        "",
+        "## Statistics",
+        "",
+        "One-way repeated-measures ANOVA over methods on the participant means (pingouin), "
+        "Mauchly's sphericity test, Greenhouse-Geisser correction, generalized eta squared "
+        f"(afex's `ges`), Holm-corrected paired t-tests and the Friedman test. Missing-cell "
+        f"policy: `{missing}`.",
+        "",
+    ]
+    lines += [_sentence(m, stats[m]) + "\n" for m in METRICS]
+    stat_files = [p for p in files if p.parent == out and p.stem in (
+        "anova", "posthoc", "friedman", "mixed_model")]  # fmt: skip
+    lines += ["Files: " + ", ".join(_link(p, out) for p in stat_files), ""]
+    lines += ["### ANOVA", "", (out / "anova.md").read_text().rstrip(), ""]
+    lines += ["### Pairwise comparisons (Holm)", "", (out / "posthoc.md").read_text().rstrip(), ""]
+    lines += ["## Figures", "", "Boxplots of the participant means (Fig. 7):", ""]
+    for p in files:
+        if p.name.startswith("boxplot_"):
+            lines.append(f"![{p.stem}]({p.name})")
+    lines += ["", "Top-down gripper paths of the analysed trials per environment and method "
+              "(Fig. 8; red target, grey other objects, blue obstacle, green place):", ""]  # fmt: skip
+    for p in files:
+        if p.name.startswith("trajectories_"):
+            lines.append(f"![{p.stem}]({p.name})")
+    lines.append("")
+    for b in breakdowns:
+        lines += [f"## Breakdown: {b.factor} = {b.level}", "", tables.table_one_markdown(b.table), ""]
+        lines += [_sentence(m, b.stats[m]) + "\n" for m in METRICS]
+        lines += ["Files: " + ", ".join(_link(p, out) for p in b.files), ""]
+    lines += ["## Data files", "", "- " + _link(out / "trial_metrics.csv", out)
+              + ": one row per completed trial, with `used` and `excluded_reason`",
+              "- " + _link(out / "cell_means.csv", out)
+              + ": one row per participant x method (empty cells kept)", ""]  # fmt: skip
+    return "\n".join(lines)
