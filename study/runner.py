@@ -108,9 +108,6 @@ class TrialRunner(Protocol):
     def close(self) -> None: ...
 
 
-_REQUIRED_FLOATS = ("t_s", "x_m", "y_m", "yaw_rad", "alpha", "obstacle_distance_m")
-
-
 def _floats(name: str, values: Any, n: int | None) -> list[float]:
     try:
         out = [float(v) for v in values]
@@ -142,7 +139,8 @@ class TrialRecorder:
         self.engine = engine
         self.trial_id = trial_id
         self.rescue_dir = rescue_dir if rescue_dir is not None else Path("unsaved_trials")
-        self.samples: list[dict[str, Any]] = []
+        #: buffered rows, tuples in `study.storage.SAMPLE_COLUMNS` order
+        self.samples: list[tuple[Any, ...]] = []
         self.events: list[dict[str, Any]] = []
         self.closed = False
         self._clock = clock
@@ -184,40 +182,52 @@ class TrialRecorder:
         robot = [None] * 4 if robot_action is None else _floats("robot_action", robot_action, 4)
         fxx, fxy, _fyx, fyy = _floats("f_inv", f_inv, 4)
         b = _floats("beliefs", beliefs, None)
-        row = {
-            "trial_id": self.trial_id,
-            "step": len(self.samples),
+        scalars = {
             "t_s": float(t_s),
-            "phase": phase,
-            "x_m": x,
-            "y_m": y,
-            "yaw_rad": yaw,
-            "user_vx": uvx,
-            "user_vy": uvy,
-            "user_wz": uwz,
-            "cmd_vx": cvx,
-            "cmd_vy": cvy,
-            "cmd_wz": cwz,
-            "robot_vx": robot[0],
-            "robot_vy": robot[1],
-            "robot_rot_cos": robot[2],
-            "robot_rot_sin": robot[3],
             "alpha": float(alpha),
-            "f_inv_xx": fxx,
-            "f_inv_xy": fxy,
-            "f_inv_yy": fyy,
-            "beliefs": json.dumps(b),
-            "extras": None if not extras else json.dumps({k: float(v) for k, v in extras.items()}),
-            "grasped": bool(grasped),
             "obstacle_distance_m": float(obstacle_distance_m),
-            "loop_period_s": None if loop_period_s is None else float(loop_period_s),
         }
-        for name in _REQUIRED_FLOATS:
-            if not math.isfinite(row[name]):
-                raise ValueError(f"sample {name} must be finite, got {row[name]}")
-        if row["loop_period_s"] is not None and not math.isfinite(row["loop_period_s"]):
-            raise ValueError(f"sample loop_period_s must be finite, got {row['loop_period_s']}")
-        self.samples.append(row)
+        period = None if loop_period_s is None else float(loop_period_s)
+        if period is not None:
+            scalars["loop_period_s"] = period
+        for name, value in scalars.items():
+            if not math.isfinite(value):
+                raise ValueError(f"sample {name} must be finite, got {value}")
+        # A tuple in storage.SAMPLE_COLUMNS order: the write path hands it to the driver as is.
+        self.samples.append(
+            (
+                self.trial_id,
+                len(self.samples),
+                scalars["t_s"],
+                phase,
+                x,
+                y,
+                yaw,
+                uvx,
+                uvy,
+                uwz,
+                cvx,
+                cvy,
+                cwz,
+                robot[0],
+                robot[1],
+                robot[2],
+                robot[3],
+                scalars["alpha"],
+                fxx,
+                fxy,
+                fyy,
+                json.dumps(b),
+                None if not extras else json.dumps({k: float(v) for k, v in extras.items()}),
+                bool(grasped),
+                scalars["obstacle_distance_m"],
+                period,
+            )
+        )
+
+    def sample_dicts(self) -> list[dict[str, Any]]:
+        """The buffered samples as column -> value dicts."""
+        return [dict(zip(storage.SAMPLE_COLUMNS, row, strict=True)) for row in self.samples]
 
     def record_control(
         self,
@@ -315,7 +325,7 @@ class TrialRecorder:
         payload = {
             "trial_id": self.trial_id,
             "final": final,
-            "samples": self.samples,
+            "samples": self.sample_dicts(),
             "events": self.events,
         }
         path.write_text(json.dumps(payload, default=str))

@@ -171,6 +171,15 @@ SAMPLE_FIELDS = (
 )
 
 
+#: Every column of ``samples`` in table order: the order of a buffered sample tuple.
+SAMPLE_COLUMNS = ("trial_id", "step", *SAMPLE_FIELDS)
+
+_SQLITE_SAMPLE_INSERT = (
+    f"INSERT INTO samples ({', '.join(SAMPLE_COLUMNS)})"
+    f" VALUES ({', '.join('?' for _ in SAMPLE_COLUMNS)})"
+)
+
+
 def _in(column: str, values: Sequence[str]) -> str:
     return f"{column} IN ({', '.join(repr(v) for v in values)})"
 
@@ -513,11 +522,16 @@ def write_attempt(
     engine: Engine,
     trial_id: int,
     *,
-    samples: Sequence[Mapping[str, Any]],
+    samples: Sequence[Sequence[Any]],
     events: Sequence[Mapping[str, Any]],
     final: Mapping[str, Any],
 ) -> int | None:
     """Write an attempt's samples, events and final state in one transaction.
+
+    ``samples`` are tuples in `SAMPLE_COLUMNS` order. On SQLite they go to
+    the driver's ``executemany`` as they are (a 60 s trial is 1,800 rows;
+    SQLAlchemy's per-row parameter processing would double the write time);
+    other databases get them through SQLAlchemy Core.
 
     ``final`` holds ``status`` ("completed" or "aborted") and the other
     columns to set. An aborted attempt gets a new planned row (attempt + 1),
@@ -535,7 +549,11 @@ def write_attempt(
                 f"trial {trial_id} is {state}, not running; its attempt was not written"
             )
         if samples:
-            conn.execute(insert(Sample), list(samples))
+            if conn.dialect.name == "sqlite":
+                conn.exec_driver_sql(_SQLITE_SAMPLE_INSERT, list(samples))
+            else:
+                rows = [dict(zip(SAMPLE_COLUMNS, r, strict=True)) for r in samples]
+                conn.execute(insert(Sample), rows)
         if events:
             conn.execute(insert(Event), list(events))
         conn.execute(update(Trial).where(Trial.id == trial_id).values(**final))

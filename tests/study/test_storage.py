@@ -193,7 +193,7 @@ def test_a_failing_write_changes_nothing_and_rescues_the_buffer(study_db, tmp_pa
     rec = TrialRecorder(engine, trial.id, rescue_dir=tmp_path / "rescue")
     for step in range(10):
         _sample(rec, step)
-    rec.samples.append(dict(rec.samples[-1]))  # a duplicate step: the insert must fail
+    rec.samples.append(rec.samples[-1])  # a duplicate step: the insert must fail
     with pytest.raises(StorageError, match=r"could not be written.*saved in"):
         rec.finish(TrialOutcome("success", 1.0))
     with Session(engine) as s:
