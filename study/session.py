@@ -317,6 +317,8 @@ def _run(
                 runner=runner.name,
                 protocol_hash=pf.hash,
                 started_at=storage.utcnow(),
+                timeout_s=spec.timeout_s,
+                control_rate_hz=spec.control_rate_hz,
             )
             recorder = TrialRecorder(engine, trial.id, rescue_dir=rescue_dir)
 

@@ -479,7 +479,14 @@ def live_trials(session: Session, participant_id: int) -> list[Trial]:
 
 
 def mark_running(
-    engine: Engine, trial_id: int, *, runner: str, protocol_hash: str, started_at: dt.datetime
+    engine: Engine,
+    trial_id: int,
+    *,
+    runner: str,
+    protocol_hash: str,
+    started_at: dt.datetime,
+    timeout_s: float | None = None,
+    control_rate_hz: float | None = None,
 ) -> None:
     """Turn a planned attempt into a running one and commit at once (visible to a crash)."""
     with engine.begin() as conn:
@@ -491,6 +498,8 @@ def mark_running(
                 runner=runner,
                 protocol_hash=protocol_hash,
                 started_at=started_at,
+                timeout_s=timeout_s,
+                control_rate_hz=control_rate_hz,
                 host=socket.gethostname(),
                 pid=os.getpid(),
             )

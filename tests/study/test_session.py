@@ -56,6 +56,7 @@ def _assert_complete(db, code="P01", scheduled=52):
     for t in completed:
         assert t.n_samples == _n_samples(db, t.id) > 0
         assert t.outcome == "success" and t.success and t.runner == "scripted"
+        assert (t.timeout_s, t.control_rate_hz) == (60.0, 30.0)
     return rows
 
 
