@@ -527,6 +527,11 @@ def _next_attempt_values(trial: Mapping[str, Any]) -> dict[str, Any]:
     return values
 
 
+def _driver_executemany(conn: Any) -> bool:
+    """Whether sample tuples can go to the driver as they are (SQLite's qmark style)."""
+    return bool(conn.dialect.name == "sqlite")
+
+
 def write_attempt(
     engine: Engine,
     trial_id: int,
@@ -558,7 +563,7 @@ def write_attempt(
                 f"trial {trial_id} is {state}, not running; its attempt was not written"
             )
         if samples:
-            if conn.dialect.name == "sqlite":
+            if _driver_executemany(conn):
                 conn.exec_driver_sql(_SQLITE_SAMPLE_INSERT, list(samples))
             else:
                 rows = [dict(zip(SAMPLE_COLUMNS, r, strict=True)) for r in samples]

@@ -238,3 +238,27 @@ def test_bad_samples_are_refused_when_recorded(study_db, field, value, match) ->
     assert rec.samples == []
     with pytest.raises(ValueError, match="event kind"):
         rec.event("explode")
+
+
+def test_the_generic_sqlalchemy_path_writes_the_same_rows(study_db, monkeypatch) -> None:
+    # PostgreSQL and other databases take the SQLAlchemy Core path; check it here on SQLite.
+    db, _ = study_db
+    engine = storage.open_engine(db)
+    with Session(engine) as s:
+        first, second = s.scalars(select(Trial.id).order_by(Trial.id).limit(2)).all()
+    written = {}
+    for trial_id, fast in ((first, True), (second, False)):
+        monkeypatch.setattr(storage, "_driver_executemany", lambda _conn, fast=fast: fast)
+        storage.mark_running(
+            engine, trial_id, runner="t", protocol_hash=_hash(engine), started_at=storage.utcnow()
+        )
+        rec = TrialRecorder(engine, trial_id)
+        for step in range(20):
+            _sample(rec, step, phase="place" if step > 9 else "pick")
+        rec.finish(TrialOutcome("success", 0.5))
+        with engine.connect() as conn:
+            rows = conn.execute(
+                select(storage.Sample.__table__).where(storage.Sample.trial_id == trial_id)
+            ).all()
+        written[fast] = [tuple(r)[1:] for r in rows]
+    assert written[True] == written[False] and len(written[True]) == 20
