@@ -1,4 +1,4 @@
-"""The PyBullet scene of a teleoperation trial: a Franka Panda over a table with the task's cylinders.
+"""The PyBullet scene of a trial: a Franka Panda over a table with the task's cylinders.
 
 The table frame of `ngsc.geometry` (the 50 cm x 50 cm workspace
 ``[0, 0.5]^2``, x to the robot's left, y away from it) sits in front of
@@ -137,7 +137,9 @@ def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def panda_ik(wx_m: float, wy_m: float, wz_m: float, world_yaw_rad: float, q7_now: float) -> FloatArray:
+def panda_ik(
+    wx_m: float, wy_m: float, wz_m: float, world_yaw_rad: float, q7_now: float
+) -> FloatArray:
     """The 7 arm joints that put the grasp point at (wx, wy, wz) pointing down, yaw ``world_yaw``.
 
     Joints 3 and 5 are zero; the rest is closed form (module docstring). The
@@ -239,9 +241,7 @@ class Scene:
         p, pybullet_data = import_pybullet()
         self._p = p
         if self.config.gui:
-            opts = (
-                f"--width={self.config.window_width_px} --height={self.config.window_height_px}"
-            )
+            opts = f"--width={self.config.window_width_px} --height={self.config.window_height_px}"
             self.client = p.connect(p.GUI, options=opts)
         else:
             self.client = p.connect(p.DIRECT)
@@ -294,16 +294,23 @@ class Scene:
 
     # -- building
 
-    def _box(self, half_extents: tuple[float, float, float], pos: tuple[float, float, float],
-             rgba: tuple[float, float, float, float]) -> int:
+    def _box(
+        self,
+        half_extents: tuple[float, float, float],
+        pos: tuple[float, float, float],
+        rgba: tuple[float, float, float, float],
+    ) -> int:
         p, cid = self._p, self.client
         vis = p.createVisualShape(
             p.GEOM_BOX, halfExtents=half_extents, rgbaColor=rgba, physicsClientId=cid
         )
         return int(
             p.createMultiBody(
-                baseMass=0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=vis,
-                basePosition=pos, physicsClientId=cid,
+                baseMass=0,
+                baseCollisionShapeIndex=-1,
+                baseVisualShapeIndex=vis,
+                basePosition=pos,
+                physicsClientId=cid,
             )
         )
 
@@ -318,14 +325,20 @@ class Scene:
     def _cylinder(self, c: Cylinder, rgba: tuple[float, float, float, float]) -> int:
         p, cid = self._p, self.client
         vis = p.createVisualShape(
-            p.GEOM_CYLINDER, radius=c.radius_m, length=c.height_m, rgbaColor=rgba,
+            p.GEOM_CYLINDER,
+            radius=c.radius_m,
+            length=c.height_m,
+            rgbaColor=rgba,
             physicsClientId=cid,
         )
         wx, wy = self.frame.to_world(c.x_m, c.y_m)
         return int(
             p.createMultiBody(
-                baseMass=0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=vis,
-                basePosition=(wx, wy, c.height_m / 2 + 0.001), physicsClientId=cid,
+                baseMass=0,
+                baseCollisionShapeIndex=-1,
+                baseVisualShapeIndex=vis,
+                basePosition=(wx, wy, c.height_m / 2 + 0.001),
+                physicsClientId=cid,
             )
         )
 
@@ -392,7 +405,7 @@ class Scene:
     # -- objects
 
     def object_positions(self) -> FloatArray:
-        """Centres of the objects now (n, 2), in the table frame; a held one is under the gripper."""
+        """Centres of the objects now (n, 2), table frame; a held one is under the gripper."""
         return self._objects_xy.copy()
 
     def _place_object(self, index: int, x_m: float, y_m: float, lifted: bool) -> None:
@@ -402,7 +415,9 @@ class Scene:
         # held: the fingers close around the top 2 cm of the object
         z = self.frame.gripper_height_m + 0.02 - obj.height_m / 2 if lifted else obj.height_m / 2
         self._p.resetBasePositionAndOrientation(
-            self._object_bodies[index], (wx, wy, z + 0.001), (0, 0, 0, 1),
+            self._object_bodies[index],
+            (wx, wy, z + 0.001),
+            (0, 0, 0, 1),
             physicsClientId=self.client,
         )
         self._objects_xy[index] = (x_m, y_m)
@@ -430,12 +445,21 @@ class Scene:
             return
         cam = self.config.camera
         self._p.resetDebugVisualizerCamera(
-            cam.distance_m, cam.yaw_deg, cam.pitch_deg, cam.target_world_m,
+            cam.distance_m,
+            cam.yaw_deg,
+            cam.pitch_deg,
+            cam.target_world_m,
             physicsClientId=self.client,
         )
 
-    def show_text(self, slot: str, text: str, line: int = 0,
-                  rgb: tuple[float, float, float] = (0.05, 0.05, 0.05), size: float = 1.6) -> None:
+    def show_text(
+        self,
+        slot: str,
+        text: str,
+        line: int = 0,
+        rgb: tuple[float, float, float] = (0.05, 0.05, 0.05),
+        size: float = 1.6,
+    ) -> None:
         """Show ``text`` in the view (one item per ``slot``, replaced in place; "" hides it)."""
         if not self.config.gui:
             return

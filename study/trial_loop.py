@@ -1,0 +1,326 @@
+"""The 30 Hz trial loop: read the device, run the controller, move the arm, buffer the sample.
+
+Rules of a trial (`run_trial`):
+
+- **Input.** Every step the device gets an `~study.devices.Observation`
+  (what the participant sees) and gives the user's command and the
+  trigger's edge. The first step with a non-zero command or a trigger pull
+  is the first input (event ``first_input``); the trial's duration counts
+  from it.
+- **Motion.** The executed command of the controller (DC, NG, LB, OA) is
+  integrated into the commanded pose (clipped to the workspace), the arm
+  follows it by IK and the pose it reached (forward kinematics) is what
+  the controller sees next and what is logged.
+- **Grasp.** A trigger pull with the gripper centre within
+  ``rule.grasp_radius_m`` (2 cm) of an object's centre attaches the nearest
+  one, right or wrong (event ``grasp``, the detail says which); with
+  nothing in reach it is only noted. Yaw alignment is not required unless
+  ``grasp_yaw_tolerance_rad`` is set (then the gripper's yaw must be within
+  it of the direction from the gripper to the object, modulo the fingers'
+  half-turn symmetry); the yaw error is in the event either way.
+- **Release.** The next pull releases (event ``release``). With the target
+  within ``rule.place_radius_m`` (2 cm) of the place's centre it is a
+  success; anywhere else the object stays where it was put down and the
+  trial goes on.
+- **Timeout.** After ``timeout_s`` of trial time the trial ends as
+  ``timeout`` (still data). The obstacle never ends a trial (no contact
+  physics); its distance is in every sample.
+- **Faults.** An unplugged device pauses the trial (event ``disconnect``,
+  a message on screen) until it is back (``reconnect``) or the experimenter
+  presses X (`TrialAborted`, recorded with the reason). The pause button
+  pauses and resumes. Paused time is not trial time. Ctrl-C and a closed
+  window propagate (the session stores the attempt as aborted).
+- **Time.** Real-time devices are paced at ``rate_hz`` against the wall
+  clock and the trial time is wall time minus pauses; scripted devices run
+  as fast as possible and the trial time is ``step / rate_hz``. Either way
+  ``loop_period_s`` is the measured wall time since the previous step.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ngsc.controllers import Controller, StepContext
+from ngsc.geometry import TABLE_WORKSPACE, Environment, Workspace, signed_distance
+from ngsc.rollout import SuccessRule
+from study.devices import DeviceAction, InputDevice, Observation
+from study.errors import TrialAborted
+from study.runner import TrialOutcome, TrialRecorder
+from study.scene import Scene
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """One trial's timing and task rule; metres, seconds, radians."""
+
+    rate_hz: float = 30.0
+    timeout_s: float = 60.0
+    #: pace at rate_hz against the wall clock (people); False: as fast as possible
+    realtime: bool = True
+    rule: SuccessRule = SuccessRule()
+    #: None: any yaw grasps; else the allowed yaw error at grasp
+    grasp_yaw_tolerance_rad: float | None = None
+    workspace: Workspace = TABLE_WORKSPACE
+    #: the last this long of a real-time step's wait is spun, not slept (OS sleep is coarse)
+    spin_s: float = 0.0015
+
+    def __post_init__(self) -> None:
+        if not self.rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {self.rate_hz}")
+        if not self.timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
+        if self.grasp_yaw_tolerance_rad is not None and not self.grasp_yaw_tolerance_rad > 0:
+            raise ValueError(
+                f"grasp_yaw_tolerance_rad must be > 0 or None, got {self.grasp_yaw_tolerance_rad}"
+            )
+
+
+class Pacer:
+    """Wall-clock pacing at a fixed rate: `wait` returns at the next tick (sleep, then spin)."""
+
+    def __init__(
+        self, rate_hz: float, spin_s: float, clock: Callable[[], float] = time.perf_counter
+    ):
+        self.dt = 1.0 / rate_hz
+        self.spin_s = spin_s
+        self.clock = clock
+        self.next = clock() + self.dt
+
+    def wait(self) -> None:
+        now = self.clock()
+        if now > self.next + self.dt:  # overran a whole period: start a new grid, no catch-up burst
+            self.next = now + self.dt
+            return
+        remaining = self.next - now - self.spin_s
+        if remaining > 0:
+            time.sleep(remaining)
+        while self.clock() < self.next:
+            pass
+        self.next += self.dt
+
+    def restart(self) -> None:
+        self.next = self.clock() + self.dt
+
+
+class KeyBuffer:
+    """The window's keyboard events of this step, shared by the keyboard device and the loop."""
+
+    def __init__(self) -> None:
+        self.events: dict[int, int] = {}
+
+    def get(self) -> dict[int, int]:
+        return self.events
+
+
+def _wrap_half_turn(angle: float) -> float:
+    return (angle + math.pi / 2) % math.pi - math.pi / 2
+
+
+MESSAGE_UNPLUGGED = "Joystick unplugged: trial paused. Plug it back in to continue."
+MESSAGE_PAUSED = "Paused. Press the pause button to continue."
+MESSAGE_ABORT_HINT = "Experimenter: press X in this window to abort the trial."
+
+
+@dataclass
+class _State:
+    cmd_pose: np.ndarray
+    pose: np.ndarray
+    phase_start: np.ndarray
+    t_s: float = 0.0
+    step: int = 0
+    first_input_s: float | None = None
+
+
+def run_trial(
+    scene: Scene,
+    device: InputDevice,
+    controller: Controller,
+    env: Environment,
+    recorder: TrialRecorder,
+    config: LoopConfig,
+    keys: KeyBuffer | None = None,
+    on_step: Callable[[int], None] | None = None,
+) -> TrialOutcome:
+    """Run one trial in ``env`` (already set in ``scene``) to success or timeout (module docstring).
+
+    ``keys`` is refreshed from the window once per step. Raises
+    `TrialAborted` when the experimenter aborts during a pause.
+    """
+    dt = 1.0 / config.rate_hz
+    pose = scene.move_gripper(env.start.x_m, env.start.y_m, env.start.yaw_rad)
+    st = _State(cmd_pose=env.start.as_array(), pose=pose, phase_start=pose[:2].copy())
+    pacer = Pacer(config.rate_hz, config.spin_s) if config.realtime else None
+    wall_start = time.perf_counter()
+    paused_s = 0.0
+    last_wall: float | None = None
+    max_steps = math.ceil(config.timeout_s * config.rate_hz - 1e-9)
+
+    def observe() -> Observation:
+        return Observation(
+            st.t_s,
+            st.pose,
+            scene.object_positions(),
+            env.target_index,
+            scene.held,
+            env.obstacle,
+            env.place,
+        )
+
+    def read() -> DeviceAction:
+        if keys is not None:
+            keys.events = scene.keyboard_events()
+        scene.reset_camera()
+        return device.get_action(observe())
+
+    def hold(reason: str, first: DeviceAction) -> None:
+        """Wait out a pause (unplugged device or pause button); TrialAborted on X."""
+        nonlocal paused_s
+        unplugged = not first.connected
+        kind = "disconnect" if unplugged else "pause"
+        recorder.event(kind, st.t_s, reason)
+        scene.show_text(
+            "message",
+            MESSAGE_UNPLUGGED if unplugged else MESSAGE_PAUSED,
+            line=2,
+            rgb=(0.8, 0.0, 0.0),
+        )
+        scene.show_text("hint", MESSAGE_ABORT_HINT, line=3, size=1.2)
+        t0 = time.perf_counter()
+        waiter = Pacer(config.rate_hz, 0.0) if config.realtime else None
+        while True:
+            if waiter is not None:
+                waiter.wait()
+            a = read()
+            if a.abort:
+                what = "unplugged" if unplugged else "paused"
+                raise TrialAborted(f"joystick {what}; the experimenter aborted the trial")
+            if unplugged and a.connected:
+                recorder.event("reconnect", st.t_s, device.describe())
+                break
+            if not unplugged and a.pause:
+                recorder.event("resume", st.t_s)
+                break
+        scene.show_text("message", "")
+        scene.show_text("hint", "")
+        if config.realtime:
+            paused_s += time.perf_counter() - t0
+            if pacer is not None:
+                pacer.restart()
+
+    while True:
+        action = read()
+        if not action.connected:
+            hold(f"{device.describe()} unplugged", action)
+            last_wall = None
+            continue
+        if action.pause:
+            hold("pause button", action)
+            last_wall = None
+            continue
+        now = time.perf_counter()
+        period = None if last_wall is None else now - last_wall
+        last_wall = now
+        if config.realtime:
+            st.t_s = now - wall_start - paused_s
+        else:
+            st.t_s = st.step * dt
+        command = np.asarray(action.command, dtype=float)
+        if st.first_input_s is None and (bool(np.any(command != 0.0)) or action.grasp):
+            st.first_input_s = st.t_s
+            recorder.event("first_input", st.t_s)
+        held = scene.held
+        if held is None:
+            goals = scene.object_positions()
+        else:
+            goals = env.place.center[None, :]
+        ctx = StepContext(goals, env.obstacle, st.phase_start)
+        out = controller.step(st.pose, command, ctx)
+        st.cmd_pose[:2] = config.workspace.clip(st.cmd_pose[:2] + out.command[:2] * dt)
+        st.cmd_pose[2] += out.command[2] * dt
+        st.pose = scene.move_gripper(*st.cmd_pose)
+        recorder.record_control(
+            t_s=st.t_s,
+            phase="pick" if held is None else "place",
+            pose=st.pose,
+            output=out,
+            grasped=held is not None,
+            obstacle_distance_m=float(signed_distance(st.pose[:2], env.obstacle)),
+            loop_period_s=period,
+        )
+        st.step += 1
+        if on_step is not None:
+            on_step(st.step)
+        if action.grasp:
+            done = _trigger(scene, env, recorder, config, st)
+            if done:
+                return TrialOutcome("success", _duration(st))
+        if st.step >= max_steps or st.t_s + dt > config.timeout_s + 1e-9:
+            recorder.event("note", st.t_s, f"timeout after {config.timeout_s:g} s")
+            return TrialOutcome("timeout", _duration(st))
+        if pacer is not None:
+            pacer.wait()
+
+
+def _duration(st: _State) -> float | None:
+    return None if st.first_input_s is None else max(0.0, st.t_s - st.first_input_s)
+
+
+def _trigger(
+    scene: Scene, env: Environment, recorder: TrialRecorder, config: LoopConfig, st: _State
+) -> bool:
+    """Grasp or release at the reached pose; True if this release is the success."""
+    rule = config.rule
+    pos = st.pose[:2]
+    if scene.held is None:
+        objects = scene.object_positions()
+        d = np.hypot(*(objects - pos).T)
+        i = int(np.argmin(d))
+        if d[i] > rule.grasp_radius_m:
+            recorder.event(
+                "note",
+                st.t_s,
+                f"trigger with no object within {rule.grasp_radius_m * 100:g} cm"
+                f" (nearest {d[i] * 100:.1f} cm)",
+            )
+            return False
+        approach = math.atan2(*(objects[i] - pos)[::-1]) if d[i] > 1e-9 else st.pose[2]
+        yaw_error = abs(_wrap_half_turn(st.pose[2] - approach))
+        tol = config.grasp_yaw_tolerance_rad
+        detail = {
+            "object": i,
+            "target": i == env.target_index,
+            "distance_m": round(float(d[i]), 5),
+            "yaw_error_rad": round(yaw_error, 4),
+        }
+        if tol is not None and yaw_error > tol:
+            recorder.event("note", st.t_s, "grasp refused, yaw not aligned " + json.dumps(detail))
+            return False
+        scene.grasp(i, pos)
+        st.phase_start = pos.copy()
+        recorder.event("grasp", st.t_s, json.dumps(detail))
+        return False
+    index = scene.release(pos)
+    st.phase_start = pos.copy()
+    to_place = float(np.hypot(*(pos - env.place.center)))
+    success = index == env.target_index and to_place <= rule.place_radius_m
+    recorder.event(
+        "release",
+        st.t_s,
+        json.dumps(
+            {
+                "object": index,
+                "target": index == env.target_index,
+                "x_m": round(float(pos[0]), 5),
+                "y_m": round(float(pos[1]), 5),
+                "place_distance_m": round(to_place, 5),
+                "success": success,
+            }
+        ),
+    )
+    return success
