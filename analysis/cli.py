@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from sqlalchemy.exc import SQLAlchemyError
 
 from analysis.errors import Error
 from analysis.report import Exclusion, analyze
@@ -75,6 +76,9 @@ def analyze_command(
             help="Empty participant x method cells: mixedlm (mixed model, default) or refuse.",
         ),
     ] = "mixedlm",
+    figures: Annotated[
+        bool, typer.Option("--figures/--no-figures", help="Draw the boxplots and trajectories.")
+    ] = True,
     progress: Annotated[
         bool, typer.Option("--progress/--no-progress", help="Progress bar while loading.")
     ] = True,
@@ -92,10 +96,11 @@ def analyze_command(
             failures=failures,  # type: ignore[arg-type]
             missing=missing,  # type: ignore[arg-type]
             progress=progress,
+            figures=figures,
             echo=lambda msg: typer.echo(msg, err=msg.startswith("WARNING")),
         )
-    except Error as e:
-        typer.echo(f"Error: {e}", err=True)
+    except (Error, SQLAlchemyError) as e:
+        typer.echo(f"Error: {str(e).splitlines()[0]}", err=True)
         raise typer.Exit(code=1) from e
     typer.echo(f"Report: {result.report_path}")
 

@@ -14,14 +14,14 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.collections import LineCollection  # noqa: E402
-from matplotlib.patches import Circle, Rectangle  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from matplotlib.axes import Axes
+from matplotlib.collections import LineCollection
+from matplotlib.patches import Circle, Rectangle
 
-from analysis.metrics import METRIC_LABELS, METRIC_LONG_NAMES, METRIC_UNITS  # noqa: E402
+from analysis.metrics import METRIC_LABELS, METRIC_LONG_NAMES, METRIC_UNITS
 
 METHOD_COLORS: dict[str, str] = {"DC": "#4c72b0", "NG": "#dd8452", "LB": "#55a868", "OA": "#c44e52"}
 TABLE_SIZE_M = 0.5
@@ -45,7 +45,9 @@ def boxplot(
     if ax is None:
         _, ax = plt.subplots(figsize=(4.0, 3.2))
     levels = list(levels) if levels is not None else sorted(data[within].astype(str).unique())
-    groups = [data.loc[data[within].astype(str) == lvl, dv].astype(float).dropna() for lvl in levels]
+    groups = [
+        data.loc[data[within].astype(str) == lvl, dv].astype(float).dropna() for lvl in levels
+    ]
     box = ax.boxplot(
         [g.to_numpy() for g in groups], positions=np.arange(len(levels)), widths=0.55,
         patch_artist=True, showfliers=False,

@@ -30,7 +30,8 @@ import numpy as np
 import pandas as pd
 import sqlalchemy as sa
 
-from analysis import figures, tables
+from analysis import figures as plots
+from analysis import tables
 from analysis.errors import AnalysisWarning, InvalidOptionError, NoDataError
 from analysis.load import StudyData, load_study
 from analysis.metrics import METRIC_LONG_NAMES, METRIC_UNITS, METRICS, trial_metrics
@@ -51,7 +52,9 @@ class Exclusion:
 
     def __post_init__(self) -> None:
         if self.kind not in ("participant", "trial"):
-            raise InvalidOptionError(f"exclusion kind must be participant or trial, got {self.kind!r}")
+            raise InvalidOptionError(
+                f"exclusion kind must be participant or trial, got {self.kind!r}"
+            )
         if not self.reason.strip():
             raise InvalidOptionError(f"exclusion of {self.kind} {self.target!r} needs a reason")
 
@@ -102,6 +105,7 @@ def analyze(
     failures: FailurePolicy = "exclude",
     missing: MissingPolicy = "mixedlm",
     progress: bool = False,
+    figures: bool = True,
     echo: Callable[[str], None] | None = None,
 ) -> AnalysisResult:
     """Analyse the study in ``db_url`` and write the report into ``out_dir``; return the result.
@@ -110,8 +114,9 @@ def analyze(
     ``friedman.csv``, ``trial_metrics.csv``, ``cell_means.csv``, the four
     ``boxplot_*.png``, ``trajectories_<env>.png`` per environment, optional
     ``by_set/`` and ``by_environment/`` breakdowns, and ``report.md`` linking
-    exactly these files. Warnings (missing cells, exclusions) go to
-    ``echo`` (e.g. ``typer.echo``), to :mod:`warnings`, and into report.md.
+    exactly these files (``figures=False`` skips the PNGs). Warnings (missing
+    cells, exclusions, data checks) go to ``echo`` (e.g. ``typer.echo``), to
+    :mod:`warnings`, and into report.md.
     """
     if failures not in FAILURE_POLICIES:
         raise InvalidOptionError(f"failures must be one of {FAILURE_POLICIES}, got {failures!r}")
@@ -159,11 +164,11 @@ def analyze(
     files += _write_tables(out, "", table, stats)
     files.append(_write(out / "trial_metrics.csv", metrics.to_csv(index=False)))
     files.append(_write(out / "cell_means.csv", cell_means.to_csv(index=False)))
-    files += figures.write_boxplots(cell_means, METRICS, out, levels=levels)
-    traj_paths = figures.write_trajectory_figures(
-        study.samples, used, study.environments, out, levels=levels
-    )
-    files += traj_paths
+    if figures:
+        files += plots.write_boxplots(cell_means, METRICS, out, levels=levels)
+        files += plots.write_trajectory_figures(
+            study.samples, used, study.environments, out, levels=levels
+        )
 
     breakdowns: list[Breakdown] = []
     for flag, factor, folder in (
@@ -275,7 +280,9 @@ def _apply_exclusions(
 
 def _cell_means(used: pd.DataFrame, subjects: Sequence[str], levels: Sequence[str]) -> pd.DataFrame:
     """One row per participant x method: the four metric means and the trial count."""
-    index = pd.MultiIndex.from_product([list(subjects), list(levels)], names=["participant", "method"])
+    index = pd.MultiIndex.from_product(
+        [list(subjects), list(levels)], names=["participant", "method"]
+    )
     grouped = used.groupby(["participant", "method"])
     means = grouped[list(METRICS)].mean().reindex(index)
     counts = grouped.size().reindex(index).fillna(0).astype(int).rename("n_trials")
@@ -307,9 +314,7 @@ def _write_tables(
     ]
     coefs = [s.mixed_coefficients for s in stats.values() if s.mixed_coefficients is not None]
     if coefs:
-        paths.append(
-            _write(out / f"{stem}mixed_model.csv", pd.concat(coefs).to_csv(index=False))
-        )
+        paths.append(_write(out / f"{stem}mixed_model.csv", pd.concat(coefs).to_csv(index=False)))
     return paths
 
 
@@ -514,18 +519,25 @@ def _report_text(
     lines += ["Files: " + ", ".join(_link(p, out) for p in stat_files), ""]
     lines += ["### ANOVA", "", (out / "anova.md").read_text().rstrip(), ""]
     lines += ["### Pairwise comparisons (Holm)", "", (out / "posthoc.md").read_text().rstrip(), ""]
-    lines += ["## Figures", "", "Boxplots of the participant means (Fig. 7):", ""]
-    for p in files:
-        if p.name.startswith("boxplot_"):
-            lines.append(f"![{p.stem}]({p.name})")
-    lines += ["", "Top-down gripper paths of the analysed trials per environment and method "
-              "(Fig. 8; red target, grey other objects, blue obstacle, green place):", ""]  # fmt: skip
-    for p in files:
-        if p.name.startswith("trajectories_"):
-            lines.append(f"![{p.stem}]({p.name})")
+    pngs = [p for p in files if p.suffix == ".png"]
+    lines += ["## Figures", ""]
+    if pngs:
+        lines += ["Boxplots of the participant means (Fig. 7):", ""]
+        lines += [f"![{p.stem}]({p.name})" for p in pngs if p.name.startswith("boxplot_")]
+        lines += ["", "Top-down gripper paths of the analysed trials per environment and "
+                  "method (Fig. 8; red target, grey other objects, blue obstacle, green "
+                  "place):", ""]  # fmt: skip
+        lines += [f"![{p.stem}]({p.name})" for p in pngs if p.name.startswith("trajectories_")]
+    else:
+        lines.append("Not drawn (figures were turned off).")
     lines.append("")
     for b in breakdowns:
-        lines += [f"## Breakdown: {b.factor} = {b.level}", "", tables.table_one_markdown(b.table), ""]
+        lines += [
+            f"## Breakdown: {b.factor} = {b.level}",
+            "",
+            tables.table_one_markdown(b.table),
+            "",
+        ]
         lines += [_sentence(m, b.stats[m]) + "\n" for m in METRICS]
         lines += ["Files: " + ", ".join(_link(p, out) for p in b.files), ""]
     lines += ["## Data files", "", "- " + _link(out / "trial_metrics.csv", out)

@@ -28,7 +28,8 @@ the pair, and ``n`` says how many that was.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -86,6 +87,14 @@ FRIEDMAN_COLUMNS: tuple[str, ...] = (
     "kendall_W",
     "note",
 )
+
+
+@contextmanager
+def _pingouin_quiet() -> Iterator[None]:
+    """Silence pingouin's own pandas deprecation notices (about its code, not the data)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="The inplace keyword")
+        yield
 
 
 def participant_means(
@@ -160,8 +169,9 @@ def rm_anova(
             f"missing: {describe_missing(cells, within, subject)}"
         )
     frame = data[[subject, within, dv]].astype({within: str})
-    aov = pg.rm_anova(frame, dv=dv, within=within, subject=subject, correction=True)
-    np2 = pg.rm_anova(frame, dv=dv, within=within, subject=subject, effsize="np2")
+    with _pingouin_quiet():
+        aov = pg.rm_anova(frame, dv=dv, within=within, subject=subject, correction=True)
+        np2 = pg.rm_anova(frame, dv=dv, within=within, subject=subject, effsize="np2")
     a = aov.iloc[0]
     row = _empty_row(dv, "rm_anova")
     eps = float(a["eps"])
@@ -258,15 +268,16 @@ def pairwise(
     wide = data.astype({within: str}).pivot(index=subject, columns=within, values=dv)
     wide = wide.reindex(columns=levels)
     long = wide.reset_index().melt(id_vars=subject, var_name=within, value_name=dv)
-    res = pg.pairwise_tests(
-        data=long,
-        dv=dv,
-        within=within,
-        subject=subject,
-        padjust="holm",
-        effsize="hedges",
-        nan_policy="pairwise",
-    )
+    with _pingouin_quiet():
+        res = pg.pairwise_tests(
+            data=long,
+            dv=dv,
+            within=within,
+            subject=subject,
+            padjust="holm",
+            effsize="hedges",
+            nan_policy="pairwise",
+        )
     rank = {lvl: i for i, lvl in enumerate(levels)}
     rows = []
     for _, r in res.iterrows():
@@ -319,7 +330,8 @@ def friedman(
         )
     else:
         frame = data[[subject, within, dv]].astype({within: str})
-        res = pg.friedman(frame, dv=dv, within=within, subject=subject).iloc[0]
+        with _pingouin_quiet():
+            res = pg.friedman(frame, dv=dv, within=within, subject=subject).iloc[0]
         row.update(
             n_subjects=int(frame[subject].nunique()),
             Q=float(res["Q"]),

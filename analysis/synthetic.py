@@ -191,9 +191,7 @@ def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[s
                     attempt += 1
                 trial_id += 1
                 timeout = bool(rng.random() < config.timeout_rate)
-                duration = max(
-                    4.0, rng.normal(config.mean_duration_s[method] * skill, 1.5)
-                )
+                duration = max(4.0, rng.normal(config.mean_duration_s[method] * skill, 1.5))
                 if timeout:
                     duration = 60.0
                 samples = _trajectory(
@@ -363,8 +361,7 @@ def write_tables(db: str | sa.Engine, tables: dict[str, pd.DataFrame]) -> sa.Eng
             frame = tables[name]
             cols = [c for c in frame.columns if c in metadata.tables[name].c]
             sql = (
-                f"INSERT INTO {name} ({', '.join(cols)}) "
-                f"VALUES ({', '.join([marker] * len(cols))})"
+                f"INSERT INTO {name} ({', '.join(cols)}) VALUES ({', '.join([marker] * len(cols))})"
             )
             columns = []
             for c in cols:

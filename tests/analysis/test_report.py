@@ -5,7 +5,6 @@ import warnings
 from pathlib import Path
 
 import matplotlib.image as mpimg
-import numpy as np
 import pandas as pd
 import pytest
 import typer
@@ -83,8 +82,8 @@ def test_table_one_csv_matches_cell_means(full: AnalysisResult) -> None:
 
 
 def test_failures_are_counted_and_policy_applied(small_db: str, tmp_path: Path) -> None:
-    incl = analyze(small_db, tmp_path / "incl", failures="include")
-    excl = analyze(small_db, tmp_path / "excl")
+    incl = analyze(small_db, tmp_path / "incl", failures="include", figures=False)
+    excl = analyze(small_db, tmp_path / "excl", figures=False)
     n_timeouts = int(excl.trial_metrics["timeout"].sum())
     assert n_timeouts > 0
     assert int(incl.trial_metrics["used"].sum()) - int(excl.trial_metrics["used"].sum()) == (
@@ -118,7 +117,7 @@ def test_missing_cell_gives_mixed_model_and_a_visible_warning(
 def test_missing_cell_refuse_policy(small_tables, make_db, tmp_path: Path) -> None:
     db = make_db(drop_cell(small_tables, "P03", "LB"), "missing_refuse")
     with pytest.warns(AnalysisWarning, match="policy: refuse"):
-        res = analyze(db, tmp_path / "r", missing="refuse")
+        res = analyze(db, tmp_path / "r", missing="refuse", figures=False)
     anova = pd.read_csv(tmp_path / "r" / "anova.csv")
     assert set(anova["test"]) == {"rm_anova"}
     assert set(anova["status"]) == {"refused"}
@@ -133,13 +132,16 @@ def test_participant_without_trials_is_not_dropped_silently(
     tables["participants"] = pd.concat([tables["participants"], extra], ignore_index=True)
     db = make_db(tables, "idle_participant")
     with pytest.warns(AnalysisWarning, match="P99 x DC"):
-        res = analyze(db, tmp_path / "r")
+        res = analyze(db, tmp_path / "r", figures=False)
     assert "P99" in set(res.cell_means["participant"])
     # Excluding the participant explicitly, with a reason, removes the warning.
     with warnings.catch_warnings():
         warnings.simplefilter("error", AnalysisWarning)
         res = analyze(
-            db, tmp_path / "r2", exclusions=[Exclusion("participant", "P99", "withdrew")]
+            db,
+            tmp_path / "r2",
+            exclusions=[Exclusion("participant", "P99", "withdrew")],
+            figures=False,
         )
     assert "participant P99: withdrew" in res.report_path.read_text()
     assert "P99" not in set(res.cell_means["participant"])
@@ -154,6 +156,7 @@ def test_exclusions_are_recorded_with_reason(small_db: str, tmp_path: Path) -> N
             Exclusion("participant", "P04", "did not follow the instructions"),
             Exclusion("trial", str(first_trial), "joystick fault"),
         ],
+        figures=False,
     )
     text = res.report_path.read_text()
     assert "participant P04: did not follow the instructions (32 trial(s) excluded)" in text
@@ -163,7 +166,12 @@ def test_exclusions_are_recorded_with_reason(small_db: str, tmp_path: Path) -> N
     assert m.loc[m["trial_id"] == first_trial, "excluded_reason"].item().endswith("joystick fault")
     assert res.stats["duration_s"].anova.iloc[0]["n_subjects"] == 5
     with pytest.raises(InvalidOptionError, match="P42"):
-        analyze(small_db, tmp_path / "x", exclusions=[Exclusion("participant", "P42", "x")])
+        analyze(
+            small_db,
+            tmp_path / "x",
+            exclusions=[Exclusion("participant", "P42", "x")],
+            figures=False,
+        )
     with pytest.raises(InvalidOptionError, match="needs a reason"):
         Exclusion("trial", "3", " ")
 
@@ -185,7 +193,7 @@ def test_cli_analyze(small_db: str, tmp_path: Path) -> None:
     runner = CliRunner()
     res = runner.invoke(
         _study_app(),
-        ["analyze", "--db", db_file, "--out", str(out), "--by-set", "--no-progress",
+        ["analyze", "--db", db_file, "--out", str(out), "--by-set", "--no-progress", "--no-figures",
          "--exclude-participant", "P05=left early"],
     )  # fmt: skip
     assert res.exit_code == 0, res.output
@@ -206,7 +214,8 @@ def test_cli_prints_missing_cell_warning(small_tables, make_db, tmp_path: Path) 
     db = make_db(drop_cell(small_tables, "P01", "OA"), "cli_missing")
     with pytest.warns(AnalysisWarning):
         res = CliRunner().invoke(
-            _study_app(), ["analyze", "--db", db, "--out", str(tmp_path / "r"), "--no-progress"]
+            _study_app(),
+            ["analyze", "--db", db, "--out", str(tmp_path / "r"), "--no-progress", "--no-figures"],
         )
     assert res.exit_code == 0, res.output
     assert "WARNING" in res.output and "P01 x OA" in res.output
