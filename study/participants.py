@@ -33,7 +33,9 @@ object in the pick phase and the green place once it holds the object.
   it intended over the same interval. Motion across the intended direction
   builds up a correction against it (gain ``course_correction_gain_per_s``,
   leaking away over ``_CORRECTION_LEAK_S``); too little progress along it
-  makes it push the stick further (an effort factor). This is how it pushes
+  makes it push the stick further (an effort factor). Both loops are slowed
+  for participants with long delays, as operators do (the crossover model):
+  otherwise they would oscillate. This is how it pushes
   against assistance that drags it toward another goal, and how it gets
   through the joystick's dead zone on a slow final approach. It never sees
   what a controller did, only where the gripper went.
@@ -287,9 +289,10 @@ class PopulationSpec:
     # Clearance people keep from a pole they see on a screen: a few cm, with
     # some cutting close (a guess, deliberately wide: the bounds reach 8 mm).
     obstacle_margin_m: TraitDistribution = _d(0.035, 0.015, 0.008, 0.08)
-    # How quickly people lean against a sideways drag (a guess that keeps the
-    # loop stable with the delay above: a correction builds in ~0.3-1 s).
-    course_correction_gain_per_s: TraitDistribution = _d(3.0, 1.0, 0.5, 6.0)
+    # How quickly people lean against a sideways drag: a correction builds
+    # up in about a second (a guess). The crossover limit in
+    # `SimulatedParticipant` caps it for participants with long delays.
+    course_correction_gain_per_s: TraitDistribution = _d(1.5, 0.5, 0.3, 3.0)
     # How exactly "over the object" they accept before pressing: about the
     # object's radius (2 cm) or less.
     tolerance_m: TraitDistribution = _d(0.012, 0.003, 0.005, 0.02)
@@ -534,6 +537,11 @@ _EFFORT_RANGE = (0.6, 3.0)
 #: how fast effort follows a relative speed shortfall; it does not leak within
 #: a phase, because a stick that needs more push keeps needing it
 _EFFORT_RATE_PER_S = 2.0
+#: phase a person's correction loops spend on delay at their crossover
+#: frequency (McRuer's crossover model: operators choose a gain that leaves
+#: a phase margin, ~0.5-0.8 rad of delay phase); it caps both correction
+#: rates at this over the loop's total lag
+_CROSSOVER_DELAY_PHASE_RAD = 0.7
 #: outward push when it finds itself inside its own margin, per margin depth
 _MARGIN_PUSH = 0.8
 #: length difference at which it takes the shorter way round ~73 % of the time
@@ -615,6 +623,12 @@ class SimulatedParticipant:
         self.rng = rng
         self.rate_hz = float(rate_hz)
         self._dt = 1.0 / self.rate_hz
+        # Everything between pushing the stick and judging the result: the
+        # stick's lag, the visual delay, half the motion window.
+        lag_s = traits.command_smoothing_s + traits.reaction_delay_s + _MOTION_WINDOW_S / 2
+        cap = _CROSSOVER_DELAY_PHASE_RAD / lag_s
+        self._correction_gain_per_s = min(traits.course_correction_gain_per_s, cap)
+        self._effort_rate_per_s = min(_EFFORT_RATE_PER_S, cap)
         self._trial_started = False
         #: trigger presses it made this trial (registered or not)
         self.presses = 0
@@ -896,7 +910,7 @@ class SimulatedParticipant:
         along = mvx * ux + mvy * uy
         perp_x, perp_y = mvx - along * ux, mvy - along * uy
         ref = max(intended_speed, 0.5 * tr.preferred_speed_m_s)
-        gain = tr.course_correction_gain_per_s
+        gain = self._correction_gain_per_s
         self._correction[0] -= dt * gain * perp_x / ref
         self._correction[1] -= dt * gain * perp_y / ref
         c = math.hypot(self._correction[0], self._correction[1])
@@ -904,7 +918,7 @@ class SimulatedParticipant:
             self._correction[0] *= _MAX_CORRECTION / c
             self._correction[1] *= _MAX_CORRECTION / c
         shortfall = (intended_speed - along) / ref
-        self._effort += dt * _EFFORT_RATE_PER_S * shortfall
+        self._effort += dt * self._effort_rate_per_s * shortfall
         self._effort = min(max(self._effort, _EFFORT_RANGE[0]), _EFFORT_RANGE[1])
 
     def _yaw(
