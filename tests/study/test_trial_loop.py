@@ -1,0 +1,251 @@
+"""Headless trials with the scripted device: every method in every environment, data vs scene."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+import ngsc
+from study import storage
+from study.devices import DeviceAction, GoalSeeker, Observation, ScriptedDevice
+from study.errors import TrialAborted
+from study.protocol import load_protocol
+from study.runner import TrialRecorder, TrialSpec
+from study.scene import Scene, SceneConfig
+from study.session import init_study, run_participant
+from study.teleop import PyBulletRunner, make_policy, make_runner, trial_caption
+from study.trial_loop import LoopConfig, run_trial
+
+REPO = Path(__file__).resolve().parents[2]
+PAPER = load_protocol(REPO / "protocols" / "ngsc_2020.toml")
+
+
+class MemoryRecorder(TrialRecorder):
+    """A recorder without a database: the buffers are what a trial would write."""
+
+    def __init__(self) -> None:
+        super().__init__(None, 1)
+
+    def rows(self) -> list[dict]:
+        return [dict(zip(storage.SAMPLE_COLUMNS, r, strict=True)) for r in self.samples]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    with Scene(SceneConfig(gui=False)) as s:
+        yield s
+
+
+def _spec(method: str, env: ngsc.Environment) -> TrialSpec:
+    p = PAPER.protocol
+    return TrialSpec(
+        trial_id=1,
+        participant="S01",
+        schedule_index=5,
+        schedule_length=52,
+        set_index=1,
+        block_index=1,
+        episode_index=1,
+        attempt=1,
+        practice=False,
+        method=method,
+        method_label=p.label(method),
+        environment=env,
+        controller_params=p.controllers.params(),
+        robot_policy="analytic",
+        controller_seed=3,
+        control_rate_hz=p.timing.control_rate_hz,
+        timeout_s=p.timing.trial_timeout_s,
+        joystick=p.joystick,
+        protocol_hash=PAPER.hash,
+    )
+
+
+ENVS = [PAPER.protocol.environment(n) for n in PAPER.protocol.environment_names()]
+
+
+@pytest.mark.parametrize("method", PAPER.protocol.design.methods)
+@pytest.mark.parametrize("env", ENVS, ids=lambda e: e.name)
+def test_scripted_trial_succeeds_and_the_samples_match_the_scene(
+    scene: Scene, method: str, env: ngsc.Environment
+) -> None:
+    runner = PyBulletRunner(device_kind="scripted", gui=False)
+    runner.scene = scene
+    rec = MemoryRecorder()
+    outcome = runner.run(_spec(method, env), rec)
+    assert outcome.outcome == "success"
+    s = rec.rows()
+    kinds = [e["kind"] for e in rec.events]
+    assert kinds.count("grasp") == 1 and kinds.count("release") == 1
+    grasp = next(e for e in rec.events if e["kind"] == "grasp")
+    assert json.loads(grasp["detail"])["target"] is True
+    release = next(e for e in rec.events if e["kind"] == "release")
+    assert json.loads(release["detail"])["success"] is True
+    # the object stands where the gripper released it, within the place radius
+    final = scene.object_positions()[env.target_index]
+    assert math.dist(final, env.place.center) <= 0.02
+    assert final == pytest.approx([s[-1]["x_m"], s[-1]["y_m"]], abs=1e-9)
+    # the logged path is what the arm reached: continuous, inside the workspace
+    path = np.array([[r["x_m"], r["y_m"]] for r in s])
+    steps = np.hypot(*np.diff(path, axis=0).T)
+    assert steps.max() <= PAPER.protocol.joystick.max_speed_m_s / 30.0 + 1e-3
+    assert bool(np.all(ngsc.TABLE_WORKSPACE.contains(path)))
+    # phases and grasp flags follow the events; every column is filled
+    grasp_t = grasp["t_s"]
+    for r in s:
+        assert r["grasped"] == (r["t_s"] > grasp_t)
+        assert r["phase"] == ("place" if r["grasped"] else "pick")
+        d = float(ngsc.signed_distance(np.array([r["x_m"], r["y_m"]]), env.obstacle))
+        assert r["obstacle_distance_m"] == pytest.approx(d)
+        assert len(json.loads(r["beliefs"])) == (1 if r["grasped"] else len(env.objects))
+    assert s[0]["loop_period_s"] is None and all(r["loop_period_s"] > 0 for r in s[1:])
+    if method in ("NG", "LB"):
+        assert all(r["robot_vx"] is not None for r in s)
+    if method == "LB":
+        assert max(r["alpha"] for r in s) > 0
+    assert outcome.duration_s == pytest.approx(s[-1]["t_s"] - s[0]["t_s"])
+
+
+def _loop(scene: Scene, script, timeout_s: float = 2.0, unplugged=()) -> tuple:
+    env = ngsc.STUDY_ENVIRONMENTS["E1"]
+    scene.set_environment(env)
+    rec = MemoryRecorder()
+    device = ScriptedDevice(script, unplugged)
+    out = run_trial(
+        scene,
+        device,
+        ngsc.make_controller("DC"),
+        env,
+        rec,
+        LoopConfig(rate_hz=30.0, timeout_s=timeout_s, realtime=False),
+    )
+    return out, rec
+
+
+def test_no_input_times_out_without_a_duration(scene: Scene) -> None:
+    out, rec = _loop(scene, lambda obs: DeviceAction())
+    assert out.outcome == "timeout" and out.duration_s is None
+    assert len(rec.samples) == 60
+
+
+def test_release_elsewhere_drops_the_object_and_the_trial_goes_on(scene: Scene) -> None:
+    env = ngsc.STUDY_ENVIRONMENTS["E1"]
+    seeker = GoalSeeker()
+    dropped = {"done": False}
+
+    def script(obs: Observation) -> DeviceAction:
+        if obs.held == obs.target_index and not dropped["done"]:
+            dropped["done"] = True
+            return DeviceAction(grasp=True)  # release right after the grasp, far from green
+        return seeker(obs)
+
+    out, rec = _loop(scene, script, timeout_s=60.0)
+    assert out.outcome == "success"
+    releases = [json.loads(e["detail"]) for e in rec.events if e["kind"] == "release"]
+    assert [r["success"] for r in releases] == [False, True]
+    assert math.dist((releases[0]["x_m"], releases[0]["y_m"]), env.target.center) < 0.02
+
+
+def test_wrong_object_grasp_is_recorded(scene: Scene) -> None:
+    env = ngsc.STUDY_ENVIRONMENTS["E1"]
+    other = 1 - env.target_index
+    state = {"n": 0}
+
+    def script(obs: Observation) -> DeviceAction:
+        d = obs.objects[other] - obs.gripper[:2]
+        if obs.held is None and state["n"] == 0:
+            if np.hypot(*d) < 0.005:
+                state["n"] = 1
+                return DeviceAction(grasp=True)
+            v = d / np.hypot(*d) * min(0.1, np.hypot(*d) * 15)
+            return DeviceAction(np.array([v[0], v[1], 0.0]))
+        return DeviceAction()
+
+    out, rec = _loop(scene, script, timeout_s=10.0)
+    grasp = json.loads(next(e for e in rec.events if e["kind"] == "grasp")["detail"])
+    assert grasp == {**grasp, "object": other, "target": False}
+    assert out.outcome == "timeout"
+
+
+def test_unplugged_pauses_and_replug_continues(scene: Scene) -> None:
+    out, rec = _loop(scene, GoalSeeker(), timeout_s=60.0, unplugged=range(10, 20))
+    kinds = [e["kind"] for e in rec.events]
+    assert kinds.index("disconnect") < kinds.index("reconnect")
+    assert out.outcome == "success"
+    # no samples while unplugged: step times stay on the 30 Hz grid
+    t = np.array([r["t_s"] for r in rec.rows()])
+    assert np.diff(t) == pytest.approx(1 / 30)
+
+
+def test_abort_while_unplugged_raises_trial_aborted(scene: Scene) -> None:
+    calls = {"n": 0}
+
+    class Abortable(ScriptedDevice):
+        def get_action(self, observation):
+            calls["n"] += 1
+            if calls["n"] == 5:
+                return DeviceAction(connected=False)
+            if calls["n"] > 5:
+                return DeviceAction(connected=False, abort=calls["n"] == 9)
+            return DeviceAction()
+
+    env = ngsc.STUDY_ENVIRONMENTS["E1"]
+    scene.set_environment(env)
+    rec = MemoryRecorder()
+    with pytest.raises(TrialAborted, match="unplugged"):
+        run_trial(
+            scene,
+            Abortable(lambda o: DeviceAction()),
+            ngsc.make_controller("DC"),
+            env,
+            rec,
+            LoopConfig(realtime=False),
+        )
+    assert [e["kind"] for e in rec.events] == ["disconnect"]
+
+
+def test_closed_window_is_an_abort_with_a_reason(tmp_path: Path) -> None:
+    runner = make_runner(device="scripted")
+    runner.open()
+    assert runner.scene is not None
+    runner.scene.disconnect()  # what closing the window does to the client
+    with pytest.raises(TrialAborted, match="window was closed"):
+        runner.run(_spec("DC", ENVS[0]), MemoryRecorder())
+    runner.close()
+
+
+def test_session_with_the_pybullet_runner_stores_samples_and_events(tmp_path: Path) -> None:
+    db = tmp_path / "s.db"
+    init_study(db, PAPER)
+    summary = run_participant(db, "P01", make_runner(device="scripted"), max_trials=5)
+    assert summary.completed == 5
+    engine = storage.open_engine(db)
+    with Session(engine) as session:
+        trials = session.scalars(select(storage.Trial).order_by(storage.Trial.schedule_index)).all()
+        done = [t for t in trials if t.status == "completed"]
+        assert [t.practice for t in done] == [True] * 4 + [False]
+        assert all(t.outcome == "success" and t.runner == "pybullet-scripted" for t in done)
+        assert all(t.n_samples > 10 for t in done)
+    engine.dispose()
+
+
+def test_policy_choice_falls_back_to_the_analytic_expert_with_a_message() -> None:
+    messages: list[str] = []
+    policy, name = make_policy("network", warn=messages.append)
+    if name == "network":
+        pytest.skip("the trained network is installed")
+    assert isinstance(policy, ngsc.AnalyticExpert) and name.startswith("analytic")
+    assert "not available" in messages[0]
+    assert make_policy("analytic")[1] == "analytic"
+
+
+def test_caption_never_shows_the_method() -> None:
+    spec = _spec("NG", ENVS[0])
+    text = trial_caption(spec, (1, 48))
+    assert text == "Trial 1 of 48" and "NG" not in text + spec.method_label
