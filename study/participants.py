@@ -70,10 +70,12 @@ Which output a device uses
 --------------------------
 A device should feed `SimulatedInput.raw_axes` (pygame-style axis values,
 the protocol's ``invert`` flags applied the way a real stick reports them)
-and `SimulatedInput.trigger` through the same axis mapping as the real
-joystick, so dead zone and scaling treat the simulated participant like a
-person. ``command`` (vx, vy in m/s, wz in rad/s) is what the deflections ask
-for with a linear stick and no dead zone: for harnesses without a mapping.
+through the real joystick's mapping, `study.devices.map_axes`, so dead zone
+and scaling treat the simulated participant like a person, and take
+`SimulatedInput.trigger` as the trigger edge. `ParticipantScript` does
+exactly that as a `study.devices.ScriptedDevice` script. ``command`` (vx,
+vy in m/s, wz in rad/s) is what the deflections ask for with a linear
+stick and no dead zone: for harnesses without a mapping.
 
 Example::
 
@@ -104,6 +106,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ngsc.geometry import TABLE_WORKSPACE, Environment, Pose
+from study.devices import DeviceAction, Observation, map_axes
 from study.errors import Error
 from study.protocol import Joystick
 
@@ -434,6 +437,23 @@ class ParticipantView:
                 raise ParticipantConfigError(f"{name} must be > 0, got {value}")
 
     @classmethod
+    def from_observation(cls, observation: Observation, joystick: Joystick) -> ParticipantView:
+        """The view of a trial loop's `study.devices.Observation` at the protocol's joystick."""
+        x, y, yaw = (float(v) for v in observation.gripper)
+        return cls(
+            time_s=float(observation.t_s),
+            gripper=Pose(x, y, yaw),
+            grasped_index=observation.held,
+            object_positions_m=np.asarray(observation.objects, dtype=float),
+            target_index=observation.target_index,
+            obstacle_center_m=observation.obstacle.center,
+            obstacle_radius_m=observation.obstacle.radius_m,
+            place_m=observation.place.center,
+            max_speed_m_s=joystick.max_speed_m_s,
+            max_yaw_rate_rad_s=joystick.max_yaw_rate_rad_s,
+        )
+
+    @classmethod
     def from_environment(
         cls,
         env: Environment,
@@ -493,23 +513,23 @@ class SimulatedInput:
         """[vx, vy, wz] (m/s, m/s, rad/s) the deflections ask for, without a dead zone."""
         return np.array([self.vx_m_s, self.vy_m_s, self.wz_rad_s])
 
-    def raw_axes(self, joystick: Joystick) -> dict[int, float]:
-        """Axis index -> value as the joystick would report it under ``joystick``'s mapping.
+    def raw_axes(self, joystick: Joystick) -> list[float]:
+        """The axis values, indexed by axis number, as the joystick would report them.
 
-        The protocol's ``invert`` flags say how the device's raw axis relates
-        to the table direction; applying them here means the device's usual
-        mapping (invert, dead zone, scale) turns these back into the same
-        directions.
+        The protocol's ``invert`` flags say how a device's raw axis relates
+        to the table direction; applying them here means the joystick's own
+        mapping (`study.devices.map_axes`: dead zone, invert, scale) turns
+        these back into the same directions. Axes the mapping does not use
+        read 0, like a stick at rest.
         """
-
-        def raw(value: float, invert: bool) -> float:
-            return -value if invert else value
-
-        return {
-            joystick.vx.axis: raw(self.roll, joystick.vx.invert),
-            joystick.vy.axis: raw(self.pitch, joystick.vy.invert),
-            joystick.wz.axis: raw(self.twist, joystick.wz.invert),
-        }
+        axes = [0.0] * (max(joystick.vx.axis, joystick.vy.axis, joystick.wz.axis) + 1)
+        for mapped, value in (
+            (joystick.vx, self.roll),
+            (joystick.vy, self.pitch),
+            (joystick.wz, self.twist),
+        ):
+            axes[mapped.axis] = -value if mapped.invert else value
+        return axes
 
 
 # Fixed parts of the model. They are constants, not traits, because they
@@ -952,3 +972,36 @@ class SimulatedParticipant:
         rate = min(tr.yaw_rate_rad_s, seen.max_yaw_rate_rad_s)
         wz = min(max(_YAW_GAIN_PER_S * error, -rate), rate) if self._turning else 0.0
         return wz, abs(error) <= tr.yaw_tolerance_rad
+
+
+class ParticipantScript:
+    """One trial of a simulated participant as a `study.devices.ScriptedDevice` script.
+
+    Each call turns the trial loop's `Observation` into a `ParticipantView`,
+    lets the participant act, and maps its raw axes through the joystick's
+    own `study.devices.map_axes`; the trigger becomes the grasp edge. The
+    first call of a script resets the participant, so make one script per
+    trial (``PyBulletRunner.script_factory``) and keep one
+    `SimulatedParticipant` per participant across its trials::
+
+        person = SimulatedParticipant(traits, rng, spec.control_rate_hz)
+        device = ScriptedDevice(ParticipantScript(person, spec.joystick))
+    """
+
+    def __init__(self, participant: SimulatedParticipant, joystick: Joystick) -> None:
+        self.participant = participant
+        self.joystick = joystick
+        self._started = False
+        #: the participant's last input, for logging its traits' effect
+        self.last_input: SimulatedInput | None = None
+
+    def __call__(self, observation: Observation) -> DeviceAction:
+        """The device reading for this step: the mapped command and the trigger edge."""
+        view = ParticipantView.from_observation(observation, self.joystick)
+        if not self._started:
+            self.participant.reset(view)
+            self._started = True
+        step = self.participant.act(view)
+        self.last_input = step
+        command = map_axes(step.raw_axes(self.joystick), self.joystick)
+        return DeviceAction(command, grasp=step.trigger)

@@ -30,8 +30,10 @@ from ngsc.geometry import (
     make_place,
     signed_distance,
 )
+from study.devices import DeviceAction, Observation, ScriptedDevice, map_axes
 from study.participants import (
     ParticipantConfigError,
+    ParticipantScript,
     ParticipantTraits,
     ParticipantView,
     PopulationSpec,
@@ -51,22 +53,8 @@ PLAUSIBLE_DURATION_S = (5.0, 40.0)
 
 
 def stick_to_command(step: SimulatedInput, joystick: Joystick) -> np.ndarray:
-    """[vx, vy, wz] from the raw axes, mapped the way a joystick device would map them."""
-    raw = step.raw_axes(joystick)
-    out = []
-    for axis, scale in (
-        (joystick.vx, joystick.max_speed_m_s),
-        (joystick.vy, joystick.max_speed_m_s),
-        (joystick.wz, joystick.max_yaw_rate_rad_s),
-    ):
-        value = -raw[axis.axis] if axis.invert else raw[axis.axis]
-        magnitude = abs(value)
-        if magnitude < joystick.deadzone:
-            out.append(0.0)
-        else:
-            rescaled = (magnitude - joystick.deadzone) / (1.0 - joystick.deadzone)
-            out.append(math.copysign(rescaled, value) * scale)
-    return np.array(out)
+    """[vx, vy, wz] from the raw axes through the joystick's own mapping."""
+    return map_axes(step.raw_axes(joystick), joystick)
 
 
 @dataclass
@@ -101,11 +89,14 @@ def run_trial(
     move_target_at_s: float | None = None,
     move_target_to: tuple[float, float] = (0.0, 0.0),
     slip_at_s: float | None = None,
+    via_device: bool = False,
 ) -> TrialResult:
     """One pick-and-place trial of ``person`` in ``env`` on the table plane (module docstring).
 
     ``move_target_at_s``: the red object jumps to ``move_target_to`` then.
     ``slip_at_s``: if the gripper holds an object then, it drops it where it is.
+    ``via_device``: read the participant through a `ScriptedDevice` with a
+    `ParticipantScript`, from `Observation`s, as the trial loop does.
     """
     dt = 1.0 / RATE_HZ
     x, y, yaw = env.start.x_m, env.start.y_m, env.start.yaw_rad
@@ -128,14 +119,33 @@ def run_trial(
             object_positions_m=objects,
         )
 
-    person.reset(view())
+    script = ParticipantScript(person, JOYSTICK)
+    device = ScriptedDevice(script)
+    device.connect()
+    if not via_device:
+        person.reset(view())
     for step_index in range(round(timeout_s * RATE_HZ)):
         if move_target_at_s is not None and held is None and abs(t - move_target_at_s) < dt / 2:
             objects[env.target_index] = move_target_to
         if slip_at_s is not None and held is not None and abs(t - slip_at_s) < dt / 2:
             held = None
-        step = person.act(view())
-        command = stick_to_command(step, JOYSTICK)
+        if via_device:
+            observation = Observation(
+                t,
+                np.array([x, y, yaw]),
+                objects.copy(),
+                env.target_index,
+                held,
+                env.obstacle,
+                env.place,
+            )
+            action: DeviceAction = device.get_action(observation)
+            assert script.last_input is not None
+            step, command = script.last_input, action.command
+            assert action.grasp == step.trigger
+        else:
+            step = person.act(view())
+            command = stick_to_command(step, JOYSTICK)
         if first_input is None and np.any(command != 0.0):
             first_input = step_index
         if controller is not None:
@@ -422,6 +432,16 @@ def test_completes_trials_under_every_method(method: str) -> None:
     assert done >= 11
 
 
+def test_drives_the_scripted_device_like_a_joystick() -> None:
+    env = ngsc.STUDY_ENVIRONMENTS["E3"]
+    traits = PopulationSpec().sample(np.random.default_rng(77))
+    direct = run_trial(participant(traits, 5), env)
+    through = run_trial(participant(traits, 5), env, via_device=True)
+    assert through.success
+    assert np.array_equal(direct.user, through.user)
+    assert np.array_equal(direct.executed, through.executed)
+
+
 def test_stick_output_is_a_joystick_output() -> None:
     env = ngsc.STUDY_ENVIRONMENTS["E2"]
     r = run_trial(participant(typical_traits(), 1), env, timeout_s=10.0)
@@ -436,7 +456,12 @@ def test_stick_output_is_a_joystick_output() -> None:
     # The protocol inverts pitch and twist: the raw axes carry the flipped sign.
     fake = SimulatedInput(0.5, 0.25, -0.75, False, 0.05, 0.025, -0.75)
     raw = fake.raw_axes(JOYSTICK)
-    assert raw == {JOYSTICK.vx.axis: 0.5, JOYSTICK.vy.axis: -0.25, JOYSTICK.wz.axis: 0.75}
+    assert len(raw) == 3
+    assert (raw[JOYSTICK.vx.axis], raw[JOYSTICK.vy.axis], raw[JOYSTICK.wz.axis]) == (
+        0.5,
+        -0.25,
+        0.75,
+    )
     assert np.allclose(
         stick_to_command(fake, JOYSTICK)[:2], [(0.5 - 0.1) / 0.9 * 0.1, (0.25 - 0.1) / 0.9 * 0.1]
     )
