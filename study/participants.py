@@ -717,23 +717,23 @@ class SimulatedParticipant:
 
         # The same draws every step, whatever happens, so that a scene change
         # cannot shift the random stream before the participant has seen it.
-        z = self.rng.standard_normal(8)
-        u_miss, u_side = self.rng.random(2)
+        z = self.rng.standard_normal(8).tolist()
+        u_miss, u_side = self.rng.random(2).tolist()
 
         # Motor noise: Ornstein-Uhlenbeck with unit stationary sd.
         decay = math.exp(-dt / tr.motor_noise_time_constant_s)
         kick = math.sqrt(1.0 - decay * decay)
         for i in range(3):
-            self._noise[i] = decay * self._noise[i] + kick * float(z[5 + i])
+            self._noise[i] = decay * self._noise[i] + kick * z[5 + i]
 
         seen, earlier = self._seen_view(t)
         if t - self._t0 < tr.start_hesitation_s:
             return SimulatedInput(0.0, 0.0, 0.0, False, 0.0, 0.0, 0.0)
 
         # Perception: where it believes the gripper is, and how it saw it move.
-        px = seen.gripper.x_m + self._bias[0] + tr.perception_noise_m * float(z[0])
-        py = seen.gripper.y_m + self._bias[1] + tr.perception_noise_m * float(z[1])
-        yaw_seen = seen.gripper.yaw_rad + _YAW_NOISE_RAD * float(z[2])
+        px = seen.gripper.x_m + self._bias[0] + tr.perception_noise_m * z[0]
+        py = seen.gripper.y_m + self._bias[1] + tr.perception_noise_m * z[1]
+        yaw_seen = seen.gripper.yaw_rad + _YAW_NOISE_RAD * z[2]
         window = seen.time_s - earlier.time_s
         if window > 0.5 * dt:
             mvx = (seen.gripper.x_m - earlier.gripper.x_m) / window
@@ -741,8 +741,8 @@ class SimulatedParticipant:
         else:
             mvx = mvy = 0.0
         motion_sd = _MOTION_NOISE_RELATIVE * math.hypot(mvx, mvy) + _MOTION_NOISE_FLOOR_M_S
-        mvx += motion_sd * float(z[3])
-        mvy += motion_sd * float(z[4])
+        mvx += motion_sd * z[3]
+        mvy += motion_sd * z[4]
         seen_speed = math.hypot(mvx, mvy)
 
         mode, goal = self._mode(seen)
