@@ -188,10 +188,10 @@ class CameraConfig:
     direction is hard to judge, unlike a top-down map.
     """
 
-    distance_m: float = 1.05
+    distance_m: float = 1.2
     yaw_deg: float = -90.0
-    pitch_deg: float = -32.0
-    target_world_m: tuple[float, float, float] = (0.50, 0.0, 0.05)
+    pitch_deg: float = -72.0
+    target_world_m: tuple[float, float, float] = (0.56, 0.0, 0.0)
     fov_deg: float = 60.0
 
 
@@ -471,8 +471,8 @@ class Scene:
         if not text:
             return
         # text floats above the far edge of the workspace, one line below the other
-        wx, wy = self.frame.to_world(0.25, 0.62)
-        pos = (wx, wy, 0.42 - 0.06 * line)
+        wx, wy = self.frame.to_world(0.52, 0.62)
+        pos = (wx, wy, 0.22 - 0.05 * line)
         self._text_ids[slot] = p.addUserDebugText(
             text, pos, textColorRGB=rgb, textSize=size, physicsClientId=cid
         )
