@@ -36,7 +36,8 @@ Decisions the paper leaves open, and why:
   phase and one network serves both phases.
 - **What is kept.** A demonstration is kept when it ends within
   ``goal_tolerance_m`` of the goal, keeps ``accept_clearance_m`` from the
-  obstacle and stays inside the workspace; `Demonstration.accepted` says
+  obstacle (or, starting closer, never gets closer than its start) and
+  stays inside the workspace; `Demonstration.accepted` says
   whether it was, and the generator counts the rejected ones.
 - **Other objects** are not obstacles: the policy state knows only the
   obstacle and the goal (Section VI-A), so the demonstrations ignore them.
@@ -45,7 +46,8 @@ Decisions the paper leaves open, and why:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -351,7 +353,8 @@ def optimize_trajectory(
         approach = pts[-1 - k].copy()
     accepted = bool(
         np.hypot(*(pts[-1] - goal)) <= params.goal_tolerance_m
-        and np.min(signed_distance(pts, obstacle)) >= params.accept_clearance_m
+        and np.min(signed_distance(pts, obstacle))
+        >= min(params.accept_clearance_m, float(signed_distance(start, obstacle)) - 1e-3)
         and np.all(workspace.contains(pts))
     )
     return Demonstration(pts, goal, obstacle.center, phase, rotation, approach, cost, accepted)
@@ -364,9 +367,11 @@ class DemoParams:
     #: extra pick demonstrations per environment from random start positions
     extra_pick_starts: int = 2
     #: extra place demonstrations per environment from random start positions
-    extra_place_starts: int = 1
-    #: random starts keep this distance from the obstacle surface
-    start_clearance_m: float = 0.04
+    extra_place_starts: int = 2
+    #: random starts keep this distance from the obstacle surface; closer
+    #: than the optimizer's clearance on purpose, so the network learns to
+    #: leave the pole from where a deviation or a user has put the gripper
+    start_clearance_m: float = 0.012
     sampler: SamplerParams = SamplerParams()
     trajopt: TrajOptParams = TrajOptParams()
 
@@ -415,35 +420,56 @@ def environment_demonstrations(
     return demos
 
 
+def _environment_job(
+    args: tuple[int, int, DemoParams],
+) -> tuple[Environment, list[Demonstration]]:
+    seed, i, params = args
+    rng = np.random.default_rng([seed, i])
+    env = sample_environment(rng, params.sampler, name=f"train-{seed}-{i}")
+    return env, environment_demonstrations(env, rng, params)
+
+
 def generate_demonstrations(
     n_environments: int,
     seed: int,
     params: DemoParams = DemoParams(),
     progress: Callable[[int], None] | None = None,
+    workers: int = 1,
 ) -> tuple[list[Environment], list[Demonstration], int]:
     """``(environments, accepted demonstrations, number rejected)`` from ``seed``.
 
     Deterministic: environment ``i`` and its random starts come from a
-    generator seeded by ``(seed, i)``, so the data do not depend on how many
-    environments were asked for before. ``progress(1)`` is called after each
+    generator seeded by ``(seed, i)``, so the data depend neither on how
+    many environments were asked for nor on ``workers`` (processes; results
+    are gathered in environment order). ``progress(1)`` is called after each
     environment (a progress bar hooks in there).
     """
     if n_environments < 1:
         raise InvalidParameterError(f"n_environments must be >= 1, got {n_environments}")
     if seed < 0:
         raise InvalidParameterError(f"seed must be >= 0, got {seed}")
+    if workers < 1:
+        raise InvalidParameterError(f"workers must be >= 1, got {workers}")
+    jobs = [(seed, i, params) for i in range(n_environments)]
     envs: list[Environment] = []
     demos: list[Demonstration] = []
     rejected = 0
-    for i in range(n_environments):
-        rng = np.random.default_rng([seed, i])
-        env = sample_environment(rng, params.sampler, name=f"train-{seed}-{i}")
-        envs.append(env)
-        for demo in environment_demonstrations(env, rng, params):
-            if demo.accepted:
-                demos.append(demo)
-            else:
-                rejected += 1
-        if progress is not None:
-            progress(1)
+
+    def collect(results: Iterable[tuple[Environment, list[Demonstration]]]) -> None:
+        nonlocal rejected
+        for env, env_demos in results:
+            envs.append(env)
+            for demo in env_demos:
+                if demo.accepted:
+                    demos.append(demo)
+                else:
+                    rejected += 1
+            if progress is not None:
+                progress(1)
+
+    if workers == 1:
+        collect(map(_environment_job, jobs))
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            collect(pool.map(_environment_job, jobs, chunksize=8))
     return envs, demos, rejected
