@@ -14,13 +14,14 @@ Use::
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from sqlalchemy.exc import SQLAlchemyError
 
-from analysis.errors import Error
+from analysis.errors import AnalysisWarning, Error
 from analysis.report import Exclusion, analyze
 
 
@@ -87,18 +88,21 @@ def analyze_command(
     try:
         exclusions = [Exclusion.parse("participant", e) for e in exclude_participant or []]
         exclusions += [Exclusion.parse("trial", e) for e in exclude_trial or []]
-        result = analyze(
-            database_url(db),
-            out,
-            by_set=by_set,
-            by_environment=by_environment,
-            exclusions=exclusions,
-            failures=failures,  # type: ignore[arg-type]
-            missing=missing,  # type: ignore[arg-type]
-            progress=progress,
-            figures=figures,
-            echo=lambda msg: typer.echo(msg, err=msg.startswith("WARNING")),
-        )
+        with warnings.catch_warnings():
+            # echo prints every warning once; the Python copy would repeat it.
+            warnings.simplefilter("ignore", AnalysisWarning)
+            result = analyze(
+                database_url(db),
+                out,
+                by_set=by_set,
+                by_environment=by_environment,
+                exclusions=exclusions,
+                failures=failures,  # type: ignore[arg-type]
+                missing=missing,  # type: ignore[arg-type]
+                progress=progress,
+                figures=figures,
+                echo=lambda msg: typer.echo(msg, err=msg.startswith("WARNING")),
+            )
     except (Error, SQLAlchemyError) as e:
         typer.echo(f"Error: {str(e).splitlines()[0]}", err=True)
         raise typer.Exit(code=1) from e

@@ -140,7 +140,7 @@ def write_boxplots(
         boxplot(cell_means, metric, within, levels=levels, ax=ax)
         ax.set_title(METRIC_LONG_NAMES.get(metric, metric).capitalize())
         path = out_dir / f"{prefix}_{metric}.png"
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=110, pil_kwargs={"compress_level": 1})
         plt.close(fig)
         paths.append(path)
     return paths
@@ -177,7 +177,7 @@ def write_trajectory_figures(
                 color=METHOD_COLORS.get(level, "#333333"), title=f"{env} - {level} (n={len(ids)})",
             )  # fmt: skip
         path = out_dir / f"trajectories_{env}.png"
-        fig.savefig(path, dpi=100)
+        fig.savefig(path, dpi=100, pil_kwargs={"compress_level": 1})
         plt.close(fig)
         paths.append(path)
     return paths

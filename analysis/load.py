@@ -173,6 +173,7 @@ def load_study(
             sa.select(*[samples_t.c[c] for c in SAMPLE_COLUMNS])
             .join(trials_t, samples_t.c.trial_id == trials_t.c.id)
             .where(analysed)
+            .order_by(samples_t.c.trial_id, samples_t.c.step)
         )
         samples = _read_samples(conn, stmt, int(n_samples), chunk_rows, progress)
 
@@ -196,7 +197,12 @@ def load_study(
         json.loads(s) if isinstance(s, str) else s for s in environments["spec"]
     ]
 
-    samples = samples.sort_values(["trial_id", "step"], kind="stable", ignore_index=True)
+    ordered = (
+        samples["trial_id"].is_monotonic_increasing
+        and (samples.groupby("trial_id", sort=False)["step"].diff().dropna() > 0).all()
+    )
+    if not ordered:  # the ORDER BY should make this a no-op
+        samples = samples.sort_values(["trial_id", "step"], kind="stable", ignore_index=True)
     return StudyData(
         participants=participants,
         trials=trials,

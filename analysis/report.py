@@ -156,8 +156,7 @@ def analyze(
             stats[metric] = analyse_metric(
                 cell_means, metric, "method", "participant", levels=levels, missing=missing
             )
-    for s in stats.values():
-        notes.extend(s.warnings)
+    notes += _merge_metric_notes(stats)
     table = tables.table_one(cell_means, levels=levels)
 
     files: list[Path] = []
@@ -191,8 +190,7 @@ def analyze(
             sub_files = _write_tables(out, stem, sub_table, sub_stats)
             files += sub_files
             breakdowns.append(Breakdown(factor, str(level), sub_table, sub_stats, sub_files))
-            for s in sub_stats.values():
-                notes.extend(f"[{factor} = {level}] {w}" for w in s.warnings)
+            notes += [f"[{factor} = {level}] {w}" for w in _merge_metric_notes(sub_stats)]
 
     for note in notes:
         warnings.warn(note, AnalysisWarning, stacklevel=2)
@@ -216,6 +214,15 @@ def analyze(
         stats=stats,
         breakdowns=breakdowns,
     )
+
+
+def _merge_metric_notes(stats: dict[str, MetricStats]) -> list[str]:
+    """The metrics' warnings, said once when every metric has the same one."""
+    bodies = {m: [w.removeprefix(f"{m}: ") for w in s.warnings] for m, s in stats.items()}
+    first = next(iter(bodies.values()), [])
+    if first and all(b == first for b in bodies.values()):
+        return [f"{', '.join(stats)}: {w}" for w in first]
+    return [w for s in stats.values() for w in s.warnings]
 
 
 def _integrity_notes(study: StudyData, metrics: pd.DataFrame) -> list[str]:
@@ -387,7 +394,8 @@ def _sentence(metric: str, s: MetricStats) -> str:
     parts = []
     for _, r in s.anova.iterrows():
         if r["status"] != "ok":
-            parts.append(f"Repeated-measures ANOVA refused: {r['note']}.")
+            what = "Repeated-measures ANOVA" if r["test"] == "rm_anova" else "Linear mixed model"
+            parts.append(f"{what} {r['status']}: {r['note']}.")
         elif r["test"] == "rm_anova":
             parts.append(
                 f"Repeated-measures ANOVA: F({r['df1']:.0f}, {r['df2']:.0f}) = {r['F']:.2f}, "
@@ -409,7 +417,7 @@ def _sentence(metric: str, s: MetricStats) -> str:
             f"Kendall's W = {f['kendall_W']:.3f}."
         )
     else:
-        parts.append(f"Friedman test refused: {f['note']}.")
+        parts.append(f"Friedman test {f['status']}: {f['note']}.")
     sig = s.posthoc[s.posthoc["p_holm"] < 0.05]
     if len(sig):
         pairs = "; ".join(
@@ -496,7 +504,7 @@ def _report_text(
     else:
         lines.append("None.")
     lines += ["", "## Warnings", ""]
-    lines += [f"> **Warning:** {n}" for n in notes] if notes else ["None."]
+    lines += [f"> **Warning:** {n}\n" for n in notes] if notes else ["None."]
     lines += [
         "",
         "## Table I",

@@ -76,6 +76,7 @@ POSTHOC_COLUMNS: tuple[str, ...] = (
     "p_unc",
     "p_holm",
     "hedges_g",
+    "note",
 )
 FRIEDMAN_COLUMNS: tuple[str, ...] = (
     "metric",
@@ -91,10 +92,18 @@ FRIEDMAN_COLUMNS: tuple[str, ...] = (
 
 @contextmanager
 def _pingouin_quiet() -> Iterator[None]:
-    """Silence pingouin's own pandas deprecation notices (about its code, not the data)."""
+    """Silence pingouin's notices that the tables already carry.
+
+    Its pandas deprecation notices are about its code, not the data; "x and
+    y are equals" and the division warnings that follow it become the
+    ``note`` of that pair in :func:`pairwise`.
+    """
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="The inplace keyword")
-        yield
+        warnings.filterwarnings("ignore", message="x and y are equals")
+        warnings.filterwarnings("ignore", category=RuntimeWarning, module="pingouin")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            yield
 
 
 def participant_means(
@@ -129,13 +138,38 @@ def missing_cells(
     data: pd.DataFrame, dv: str, within: str = "method", subject: str = "participant"
 ) -> pd.DataFrame:
     """Return the subject x level cells of ``data`` whose ``dv`` is NaN."""
-    cells = data.loc[data[dv].isna(), [subject, within]]
-    return cells.astype({within: str}).reset_index(drop=True)
+    return data.loc[data[dv].isna(), [subject, within]].reset_index(drop=True)
 
 
-def describe_missing(cells: pd.DataFrame, within: str, subject: str) -> str:
-    """Return 'P03 x NG, P07 x LB'-style text for missing cells."""
-    return ", ".join(f"{s} x {w}" for s, w in zip(cells[subject], cells[within], strict=True))
+def describe_missing(
+    cells: pd.DataFrame, within: str, subject: str, levels: Sequence[str] | None = None
+) -> str:
+    """Return missing cells as text: 'P03 x NG, P07 x NG/LB, P09 (no data)'."""
+    if cells.empty:
+        return ""
+    all_levels = set(map(str, levels)) if levels is not None else set()
+    parts = []
+    for subj, grp in cells.groupby(subject, sort=True):
+        missing = list(grp[within].astype(str))
+        if all_levels and set(missing) == all_levels:
+            parts.append(f"{subj} (no data)")
+        else:
+            parts.append(f"{subj} x {'/'.join(missing)}")
+    return ", ".join(parts)
+
+
+def no_within_variation(
+    data: pd.DataFrame, dv: str, within: str = "method", subject: str = "participant"
+) -> bool:
+    """True if every subject has the same value under every level (to round-off).
+
+    Then F, the Friedman statistic and the effect sizes are 0/0; pingouin
+    returns round-off noise (even negative F) instead of saying so.
+    """
+    values = data[dv].astype(float)
+    spread = values.groupby(data[subject]).agg(lambda v: v.max() - v.min())
+    scale = max(1.0, float(values.abs().max()))
+    return bool((spread <= 1e-9 * scale).all())
 
 
 def _empty_row(metric: str, test: str) -> dict[str, object]:
@@ -169,28 +203,42 @@ def rm_anova(
             f"missing: {describe_missing(cells, within, subject)}"
         )
     frame = data[[subject, within, dv]].astype({within: str})
+    if no_within_variation(frame, dv, within, subject):
+        row = _empty_row(dv, "rm_anova")
+        row.update(
+            status="undefined",
+            n_subjects=int(frame[subject].nunique()),
+            df1=float(frame[within].nunique() - 1),
+            df2=float((frame[within].nunique() - 1) * (frame[subject].nunique() - 1)),
+            note="F is undefined: every participant has the same value under every method",
+        )
+        return pd.DataFrame([row], columns=list(ANOVA_COLUMNS))
     with _pingouin_quiet():
         aov = pg.rm_anova(frame, dv=dv, within=within, subject=subject, correction=True)
         np2 = pg.rm_anova(frame, dv=dv, within=within, subject=subject, effsize="np2")
+    # pingouin drops the columns it cannot compute (all-NaN), so read them with .get.
     a = aov.iloc[0]
+    get = lambda key: float(a[key]) if key in a and pd.notna(a[key]) else np.nan  # noqa: E731
     row = _empty_row(dv, "rm_anova")
-    eps = float(a["eps"])
+    eps = get("eps")
     row.update(
         n_subjects=int(frame[subject].nunique()),
-        df1=float(a["ddof1"]),
-        df2=float(a["ddof2"]),
-        F=float(a["F"]),
-        p=float(a["p_unc"]),
-        mauchly_W=float(a.get("W_spher", np.nan)),
-        mauchly_p=float(a.get("p_spher", np.nan)),
-        sphericity=bool(a["sphericity"]) if "sphericity" in a else True,
+        df1=get("ddof1"),
+        df2=get("ddof2"),
+        F=get("F"),
+        p=get("p_unc"),
+        mauchly_W=get("W_spher"),
+        mauchly_p=get("p_spher"),
+        sphericity=bool(a["sphericity"]) if "sphericity" in a else np.nan,
         eps_gg=eps,
-        df1_gg=float(a["ddof1"]) * eps,
-        df2_gg=float(a["ddof2"]) * eps,
-        p_gg=float(a.get("p_GG_corr", a["p_unc"])),
-        ges=float(a["ng2"]),
-        np2=float(np2.iloc[0]["np2"]),
+        df1_gg=get("ddof1") * eps,
+        df2_gg=get("ddof2") * eps,
+        p_gg=get("p_GG_corr"),
+        ges=get("ng2"),
+        np2=float(np2.iloc[0]["np2"]) if "np2" in np2 else np.nan,
     )
+    if not np.isfinite(row["F"]):  # type: ignore[arg-type]
+        row.update(status="undefined", note="pingouin returned no finite F")
     return pd.DataFrame([row], columns=list(ANOVA_COLUMNS))
 
 
@@ -221,10 +269,35 @@ def mixed_model(
     )
     frame = frame[np.isfinite(frame["y"])]
     term = f"C(cond, Treatment({levels[0]!r}))"
+    try:
+        return _fit_mixed(frame, dv, within, term)
+    except (np.linalg.LinAlgError, ValueError) as e:
+        row = _empty_row(dv, "mixedlm")
+        row.update(
+            status="failed",
+            n_subjects=int(frame["subj"].nunique()),
+            note=f"MixedLM could not be fitted: {e}",
+        )
+        return pd.DataFrame([row], columns=list(ANOVA_COLUMNS)), pd.DataFrame()
+
+
+def _fit_mixed(
+    frame: pd.DataFrame, dv: str, within: str, term: str
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         fit = smf.mixedlm(f"y ~ {term}", frame, groups=frame["subj"]).fit(reml=True)
         terms = fit.wald_test_terms(scalar=True).summary_frame()
+        coefs = pd.DataFrame(
+            {
+                "metric": dv,
+                "term": fit.fe_params.index.str.replace(term, within, regex=False),
+                "estimate": fit.fe_params.to_numpy(),
+                "se": fit.bse_fe.to_numpy(),
+                "z": fit.tvalues[fit.fe_params.index].to_numpy(),
+                "p": fit.pvalues[fit.fe_params.index].to_numpy(),
+            }
+        )
     notes = sorted({str(w.message).splitlines()[0] for w in caught})
     row = _empty_row(dv, "mixedlm")
     test = terms.loc[term]
@@ -235,16 +308,6 @@ def mixed_model(
         p=float(test["P>chi2"]),
         note="MixedLM (REML, random intercept per participant), Wald chi2 of method"
         + (f"; statsmodels warned: {'; '.join(notes)}" if notes else ""),
-    )
-    coefs = pd.DataFrame(
-        {
-            "metric": dv,
-            "term": fit.fe_params.index.str.replace(term, within, regex=False),
-            "estimate": fit.fe_params.to_numpy(),
-            "se": fit.bse_fe.to_numpy(),
-            "z": fit.tvalues[fit.fe_params.index].to_numpy(),
-            "p": fit.pvalues[fit.fe_params.index].to_numpy(),
-        }
     )
     return pd.DataFrame([row], columns=list(ANOVA_COLUMNS)), coefs
 
@@ -287,6 +350,11 @@ def pairwise(
         else:
             sign = 1.0
         both = wide[[a, b]].dropna()
+        t_value = float(r["T"]) if "T" in r and pd.notna(r["T"]) else np.nan
+        note = ""
+        if not np.isfinite(t_value):
+            # pingouin gives no t when the paired differences are all zero.
+            note = "no test: the two methods have identical values"
         rows.append(
             {
                 "metric": dv,
@@ -295,11 +363,12 @@ def pairwise(
                 "n": len(both),
                 "mean_A": float(both[a].mean()),
                 "mean_B": float(both[b].mean()),
-                "T": sign * float(r["T"]),
-                "dof": float(r["dof"]),
-                "p_unc": float(r["p_unc"]),
-                "p_holm": float(r["p_corr"]),
-                "hedges_g": sign * float(r["hedges"]),
+                "T": sign * t_value,
+                "dof": float(r.get("dof", len(both) - 1)),
+                "p_unc": float(r.get("p_unc", np.nan)),
+                "p_holm": float(r.get("p_corr", np.nan)),
+                "hedges_g": sign * float(r.get("hedges", np.nan)),
+                "note": note,
             }
         )
     out = pd.DataFrame(rows, columns=list(POSTHOC_COLUMNS))
@@ -327,6 +396,12 @@ def friedman(
             status="refused",
             note="Friedman needs every participant under every method; missing: "
             + describe_missing(cells, within, subject),
+        )
+    elif no_within_variation(data, dv, within, subject):
+        row.update(
+            status="undefined",
+            n_subjects=int(data[subject].nunique()),
+            note="every participant has the same value under every method",
         )
     else:
         frame = data[[subject, within, dv]].astype({within: str})
@@ -380,7 +455,7 @@ def analyse_metric(
     if cells.empty:
         anova = rm_anova(data, dv, within, subject)
     else:
-        text = describe_missing(cells, within, subject)
+        text = describe_missing(cells, within, subject, levels)
         refused = _empty_row(dv, "rm_anova")
         refused.update(
             status="refused",
@@ -392,6 +467,10 @@ def analyse_metric(
             mixed_row, coefs = mixed_model(data, dv, within, subject, levels=levels)
             rows.append(mixed_row)
             action = "a linear mixed model (MixedLM) on all available cells is reported instead"
+            if mixed_row.iloc[0]["status"] != "ok":
+                action += f", but it failed ({mixed_row.iloc[0]['note']})"
+            if coefs is not None and coefs.empty:
+                coefs = None
         else:
             action = "no omnibus test is reported (policy: refuse)"
         anova = pd.concat(rows, ignore_index=True)
@@ -400,6 +479,9 @@ def analyse_metric(
             f"The repeated-measures ANOVA and Friedman test were not run; {action}. "
             "Pairwise tests use the participants with both methods (see n)."
         )
+    undefined = anova[anova["status"] == "undefined"]
+    if len(undefined):
+        notes.append(f"{dv}: the ANOVA is undefined: {undefined.iloc[0]['note']}.")
     for note in notes:
         warnings.warn(note, AnalysisWarning, stacklevel=2)
     return MetricStats(

@@ -131,7 +131,7 @@ def test_participant_without_trials_is_not_dropped_silently(
     extra = tables["participants"].iloc[[0]].assign(id=99, code="P99")
     tables["participants"] = pd.concat([tables["participants"], extra], ignore_index=True)
     db = make_db(tables, "idle_participant")
-    with pytest.warns(AnalysisWarning, match="P99 x DC"):
+    with pytest.warns(AnalysisWarning, match=r"P99 \(no data\)"):
         res = analyze(db, tmp_path / "r", figures=False)
     assert "P99" in set(res.cell_means["participant"])
     # Excluding the participant explicitly, with a reason, removes the warning.
@@ -212,7 +212,8 @@ def test_cli_analyze(small_db: str, tmp_path: Path) -> None:
 
 def test_cli_prints_missing_cell_warning(small_tables, make_db, tmp_path: Path) -> None:
     db = make_db(drop_cell(small_tables, "P01", "OA"), "cli_missing")
-    with pytest.warns(AnalysisWarning):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", AnalysisWarning)  # printed, not raised as a warning
         res = CliRunner().invoke(
             _study_app(),
             ["analyze", "--db", db, "--out", str(tmp_path / "r"), "--no-progress", "--no-figures"],
