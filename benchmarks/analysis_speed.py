@@ -59,9 +59,10 @@ def main() -> int:
             cpus.append(time.process_time() - c0)
             print(f"run {run + 1}: wall {walls[-1]:.2f} s, cpu {cpus[-1]:.2f} s")
     median = statistics.median(walls)
+    cpu = statistics.median(cpus)
     print(
         f"analysis of {n_samples} samples: median wall {median:.2f} s "
-        f"(min {min(walls):.2f}, max {max(walls):.2f}), median cpu {statistics.median(cpus):.2f} s; "
+        f"(min {min(walls):.2f}, max {max(walls):.2f}), median cpu {cpu:.2f} s; "
         f"target < {TARGET_S:.0f} s: {'met' if median < TARGET_S else 'NOT met'}"
     )
     return 0 if median < TARGET_S else 1
