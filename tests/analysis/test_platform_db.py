@@ -1,0 +1,47 @@
+"""The analysis on a database written by the platform itself (study init + scripted runner).
+
+The scripted runner writes synthetic trials through the real storage layer,
+so this checks the schema contract end to end, not the numbers (its trials
+are identical across methods, which the statistics must call undefined).
+"""
+
+from pathlib import Path
+
+import pytest
+
+from analysis.errors import AnalysisWarning
+from analysis.report import Exclusion, analyze
+from tests.analysis.conftest import files_under, report_links
+
+session = pytest.importorskip("study.session")
+protocol = pytest.importorskip("study.protocol")
+runners = pytest.importorskip("study.runner")
+
+PROTOCOL = Path(__file__).resolve().parents[2] / "protocols" / "ngsc_2020.toml"
+RUN = ("S01", "S02", "S03")
+
+
+@pytest.mark.slow
+def test_analysis_of_a_platform_database(tmp_path: Path) -> None:
+    db = tmp_path / "study.db"
+    session.init_study(db, protocol.load_protocol(PROTOCOL), simulated=True)
+    runner = runners.load_runner("scripted")
+    for code in RUN:
+        session.run_participant(db, code, runner)
+
+    with pytest.warns(AnalysisWarning) as caught:
+        res = analyze(f"sqlite:///{db}", tmp_path / "report")
+    text = " ".join(str(w.message) for w in caught)
+    assert "scripted" in text  # synthetic runner flagged
+    assert "S04 (no data)" in text  # participants not run yet are not dropped silently
+    m = res.trial_metrics
+    assert set(m["participant"]) == set(RUN)
+    assert len(m) == 48 * len(RUN)  # practice trials are not analysed
+    assert m["n_samples"].gt(0).all()
+    assert report_links(res.report_path) == files_under(tmp_path / "report") - {"report.md"}
+
+    others = [Exclusion("participant", f"S{i:02d}", "not run yet") for i in range(4, 17)]
+    with pytest.warns(AnalysisWarning, match="undefined"):
+        res = analyze(f"sqlite:///{db}", tmp_path / "r2", exclusions=others, figures=False)
+    anova = res.stats["duration_s"].anova.iloc[0]
+    assert (anova["df1"], anova["df2"]) == (3, 6)
