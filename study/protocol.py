@@ -237,6 +237,34 @@ class Controllers(_Strict):
         )
 
 
+class Simulation(_Strict):
+    """Simulated participants for ``study dry-run``: the population their traits come from.
+
+    ``population`` holds one table per trait of `study.participants.ParticipantTraits`
+    (``{mean, sd, min, max, distribution}``; a table may give only some keys,
+    a missing trait keeps `study.participants.PopulationSpec`'s default).
+    Each simulated participant's traits are drawn from it with a seed derived
+    from the protocol's seed and the participant's code.
+    """
+
+    population: dict[str, dict[str, float | str]] = {}
+
+    @model_validator(mode="after")
+    def _valid_population(self) -> Simulation:
+        self.population_spec()
+        return self
+
+    def population_spec(self) -> Any:
+        """The `study.participants.PopulationSpec` this table describes."""
+        # Imported here: study.participants imports this module (for Joystick).
+        from study.participants import ParticipantConfigError, PopulationSpec
+
+        try:
+            return PopulationSpec.from_mapping(self.population)
+        except ParticipantConfigError as e:
+            raise ValueError(str(e)) from None
+
+
 class Protocol(_Strict):
     """A whole protocol file."""
 
@@ -253,6 +281,8 @@ class Protocol(_Strict):
     controllers: Controllers
     #: environments defined in the file, beside `ngsc.STUDY_ENVIRONMENTS`
     environments: list[EnvironmentSpec] = []
+    #: the simulated participants' population (dry-runs only)
+    simulation: Simulation = Field(default_factory=Simulation)
 
     def environment(self, name: str) -> Environment:
         """The `ngsc` environment called ``name``: inline first, then the study's."""
