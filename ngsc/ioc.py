@@ -106,7 +106,8 @@ def to_cell(
     sx, sy = workspace.size_m
     i = np.floor((points[..., 0] - workspace.x_min_m) / sx * n)
     j = np.floor((points[..., 1] - workspace.y_min_m) / sy * n)
-    return np.clip(np.stack([i, j], axis=-1), 0, n - 1).astype(np.int64)
+    out: IntArray = np.clip(np.stack([i, j], axis=-1), 0, n - 1).astype(np.int64)
+    return out
 
 
 def cell_features(
@@ -249,9 +250,7 @@ def grid_path(
     cells = cells[keep]
     goal_cell = to_cell(goal, params, workspace)
     hit = np.flatnonzero(np.all(cells == goal_cell, axis=1))
-    if hit.size:
-        return cells[: hit[0] + 1]
-    out: IntArray = np.vstack([cells, goal_cell[None]])
+    out: IntArray = cells[: hit[0] + 1] if hit.size else np.vstack([cells, goal_cell[None]])
     return out
 
 

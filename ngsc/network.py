@@ -291,7 +291,7 @@ def build_dataset(
 class TrainParams:
     """Optimisation of the multi-loss (module docstring)."""
 
-    epochs: int = 25
+    epochs: int = 20
     batch_size: int = 512
     learning_rate: float = 2e-3
     #: final learning rate as a fraction of the first (cosine schedule)

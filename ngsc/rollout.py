@@ -209,11 +209,11 @@ def rollout_batch(
                 durations[i] = elapsed
     results = []
     for i in range(n):
-        ev = events[i]
-        if ev is None:  # unreachable unless timeout_s * rate_hz rounds below the clock
-            ev, durations[i] = Event.TIMEOUT, max_steps * dt
+        end = events[i]
+        if end is None:  # unreachable unless timeout_s * rate_hz rounds below the clock
+            end, durations[i] = Event.TIMEOUT, max_steps * dt
         results.append(
-            RolloutResult(ev, float(durations[i]), np.array(paths[i]), min_clear[i], grasp_err[i])
+            RolloutResult(end, float(durations[i]), np.array(paths[i]), min_clear[i], grasp_err[i])
         )
     return results
 

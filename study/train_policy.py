@@ -58,7 +58,7 @@ app = typer.Typer(add_completion=False, rich_markup_mode=None)
 class PipelineParams:
     """Sizes of the training pipeline."""
 
-    n_environments: int = 2000
+    n_environments: int = 1000
     n_ioc_demos: int = 240
     #: processes for the demonstrations (the data do not depend on it)
     workers: int = 1
