@@ -389,16 +389,93 @@ def analyze() -> None:
     raise typer.Exit(code=1)
 
 
-@app.command("dry-run", context_settings=_STUB_SETTINGS)
-def dry_run() -> None:
-    """Run the whole study with simulated participants (not implemented yet).
+@app.command("dry-run")
+def dry_run(
+    protocol: ProtocolOption = DEFAULT_PROTOCOL,
+    out: Annotated[
+        Path,
+        typer.Option("--out", file_okay=False, help="Folder for the database and the report."),
+    ] = Path("dry-run"),
+    db: Annotated[
+        str | None,
+        typer.Option(
+            "--db",
+            help="Database (default <out>/study.db); an existing dry-run database is resumed.",
+        ),
+    ] = None,
+    participants: Annotated[
+        int | None,
+        typer.Option("--participants", min=1, help="Simulated participants (default: protocol's)."),
+    ] = None,
+    sets: Annotated[
+        int | None,
+        typer.Option("--sets", min=1, help="Sets per participant (default: the protocol's)."),
+    ] = None,
+    workers: Annotated[
+        int, typer.Option("--workers", min=1, help="Participants run in parallel processes.")
+    ] = 2,
+    allow_unbalanced: Annotated[
+        bool,
+        typer.Option("--allow-unbalanced", help="Run a participant count that cannot be balanced."),
+    ] = False,
+    analysis: Annotated[
+        bool, typer.Option("--analysis/--no-analysis", help="Analyse the database at the end.")
+    ] = True,
+) -> None:
+    """Run the whole study with simulated participants, then analyse it and print Table I.
 
-    Example: study dry-run --protocol protocols/ngsc_2020.toml --db dry.db
+    Uses the real schedule, trial runner (headless PyBullet), storage and
+    analysis; only the person is simulated (study/participants.py). Run it
+    again with the same --db to resume after an interruption.
+
+    Example: study dry-run --participants 4 --sets 1 --out dry-run/
     """
-    _console(stderr=True).print(
-        "error: study dry-run is not implemented yet; it comes with the dry-run issue"
+    from study.dryrun import dry_run as run_dry
+
+    console = _console()
+    progress = Progress(
+        TextColumn("trials"), BarColumn(), MofNCompleteColumn(), console=_console(stderr=True)
     )
-    raise typer.Exit(code=1)
+    task = progress.add_task("trials", total=None)
+
+    def tick(done: int, total: int) -> None:
+        progress.update(task, completed=done, total=total)
+
+    try:
+        with progress:
+            result = run_dry(
+                protocol,
+                out,
+                db=db,
+                participants=participants,
+                sets=sets,
+                workers=workers,
+                allow_unbalanced=allow_unbalanced,
+                analyze=analysis,
+                progress=tick,
+                echo=lambda msg: progress.console.print(msg, markup=False),
+            )
+    except errors.Error as e:
+        _fail(e)
+    failed = [r for r in result.participants if r.error]
+    completed = sum(r.completed for r in result.participants)
+    console.print(
+        f"{completed} trials completed in {result.wall_time_s:.0f} s"
+        f" ({len(result.participants)} participants, {workers} workers)",
+        markup=False,
+    )
+    if result.report is not None:
+        table = result.report.out_dir / "table1.md"
+        if table.exists():
+            console.print(table.read_text(), markup=False)
+        console.print(f"report: {result.report.report_path}", markup=False)
+    if failed:
+        raise typer.Exit(code=1)
+
+
+from study.devices_cli import devices as _devices  # noqa: E402
+
+app.command("devices")(_devices)
 
 
 if __name__ == "__main__":

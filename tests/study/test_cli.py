@@ -266,7 +266,7 @@ def test_export_writes_csv_and_parquet(study_db, tmp_path) -> None:
     assert bad.exit_code == 2
 
 
-@pytest.mark.parametrize("command", ["analyze", "dry-run"])
+@pytest.mark.parametrize("command", ["analyze"])
 def test_later_entry_points_say_they_are_not_implemented(command) -> None:
     result = cli.invoke(app, [command, "--db", "x.db"])
     assert result.exit_code == 1
