@@ -56,6 +56,7 @@ class DeviceError(Error):
 
 def import_pygame() -> ModuleType:
     """pygame, or a `DeviceError` with the install command."""
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
     try:
         import pygame
     except ImportError as e:

@@ -28,6 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import ngsc
 from ngsc.controllers import make_controller
 from ngsc.policy import AnalyticExpert, RobotPolicy
 from ngsc.rollout import SuccessRule
@@ -62,11 +63,10 @@ def make_policy(kind: str, warn: Callable[[str], None] | None = None) -> tuple[R
     if kind != "network":
         raise Error(f"robot_policy must be 'network' or 'analytic', got {kind!r}")
     try:
-        from ngsc import network  # type: ignore[attr-defined]
+        from ngsc import network
 
-        loader = getattr(network, "load_policy", None) or network.load_default_policy
-        return loader(), "network"
-    except (ImportError, AttributeError, FileNotFoundError, OSError) as e:
+        return network.load_default_policy(), "network"
+    except (ImportError, AttributeError, OSError, ngsc.Error) as e:
         why = f"{type(e).__name__}: {e}"
         name = f"analytic (network unavailable: {why})"
         (warn or _stderr)(

@@ -141,3 +141,13 @@ def test_keyboard_goes_through_the_same_mapping() -> None:
     assert a.command == pytest.approx([v, v, 0.0]) and a.grasp
     keys = {ord("a"): KEY_IS_DOWN}
     assert dev.get_action(None).command[2] == pytest.approx(MAPPING.max_yaw_rate_rad_s)
+
+
+def test_study_devices_lists_what_pygame_sees(monkeypatch: pytest.MonkeyPatch) -> None:
+    from typer.testing import CliRunner
+
+    from study.cli import app
+
+    monkeypatch.setattr(pygame.joystick, "get_count", lambda: 0)
+    res = CliRunner().invoke(app, ["devices", "--list"])
+    assert res.exit_code == 1 and "no joystick found" in res.output

@@ -235,11 +235,19 @@ def test_session_with_the_pybullet_runner_stores_samples_and_events(tmp_path: Pa
     engine.dispose()
 
 
-def test_policy_choice_falls_back_to_the_analytic_expert_with_a_message() -> None:
+def test_policy_choice_falls_back_to_the_analytic_expert_with_a_message(monkeypatch) -> None:
+    from ngsc import network
+
+    if network.default_weights_path().exists():
+        policy, name = make_policy("network")
+        assert name == "network" and not isinstance(policy, ngsc.AnalyticExpert)
+
+    def missing():
+        raise network.WeightsError("policy weights file x does not exist")
+
+    monkeypatch.setattr(network, "load_default_policy", missing)
     messages: list[str] = []
     policy, name = make_policy("network", warn=messages.append)
-    if name == "network":
-        pytest.skip("the trained network is installed")
     assert isinstance(policy, ngsc.AnalyticExpert) and name.startswith("analytic")
     assert "not available" in messages[0]
     assert make_policy("analytic")[1] == "analytic"

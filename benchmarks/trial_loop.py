@@ -1,0 +1,107 @@
+"""Per-step cost of a headless NG trial against bare PyBullet IK + joint reset, and 30 Hz pacing.
+
+Run: /work/venv/bin/python benchmarks/trial_loop.py [--realtime-s 30]
+
+1. A headless NG trial (scripted device, E1, analytic policy) step by step,
+   against `pybullet.calculateInverseKinematics` (PyBullet's defaults) plus
+   resetting the 7 arm joints along the same gripper path, in the same run.
+2. The real-time loop (DC, an idle scripted device forced to real time):
+   the measured period over ``--realtime-s`` seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+import ngsc
+from study import storage
+from study.devices import DeviceAction, GoalSeeker, ScriptedDevice
+from study.runner import TrialRecorder
+from study.scene import ARM_JOINTS, GRASP_LINK, Scene, SceneConfig
+from study.trial_loop import LoopConfig, run_trial
+
+
+def ng_trial(scene: Scene, env: ngsc.Environment) -> tuple[float, int, np.ndarray]:
+    rec = TrialRecorder(None, 1)
+    scene.set_environment(env)
+    t0 = time.perf_counter()
+    run_trial(
+        scene,
+        ScriptedDevice(GoalSeeker()),
+        ngsc.make_controller("NG"),
+        env,
+        rec,
+        LoopConfig(realtime=False),
+    )
+    dt = time.perf_counter() - t0
+    i = storage.SAMPLE_COLUMNS.index("x_m")
+    path = np.array([r[i : i + 3] for r in rec.samples], dtype=float)  # x_m, y_m, yaw_rad
+    return dt, len(rec.samples), path
+
+
+def bare_ik(scene: Scene, path: np.ndarray) -> float:
+    import pybullet as p
+
+    f, cid, robot = scene.frame, scene.client, scene.robot
+    t0 = time.perf_counter()
+    for x, y, yaw in path:
+        wx, wy = f.to_world(x, y)
+        orn = p.getQuaternionFromEuler([math.pi, 0.0, f.yaw_to_world(yaw)])
+        q = p.calculateInverseKinematics(
+            robot, GRASP_LINK, [wx, wy, f.gripper_height_m], orn, physicsClientId=cid
+        )
+        for j in ARM_JOINTS:
+            p.resetJointState(robot, j, q[j], physicsClientId=cid)
+    return time.perf_counter() - t0
+
+
+class Idle(ScriptedDevice):
+    realtime = True
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--realtime-s", type=float, default=30.0)
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    env = ngsc.STUDY_ENVIRONMENTS["E1"]
+    with Scene(SceneConfig(gui=False)) as scene:
+        ratios, trial_ms, bare_ms = [], [], []
+        for _ in range(args.repeats):
+            dt, n, path = ng_trial(scene, env)
+            db = bare_ik(scene, path)
+            trial_ms.append(dt / n * 1e3)
+            bare_ms.append(db / n * 1e3)
+            ratios.append(dt / db)
+        print(
+            f"NG trial: {n} steps; per step {np.median(trial_ms):.3f} ms (median of"
+            f" {args.repeats}); bare IK + joint reset {np.median(bare_ms):.3f} ms;"
+            f" ratio {np.median(ratios):.2f}x (min {min(ratios):.2f}, max {max(ratios):.2f})"
+        )
+        rec = TrialRecorder(None, 1)
+        scene.set_environment(env)
+        run_trial(
+            scene,
+            Idle(lambda o: DeviceAction()),
+            ngsc.make_controller("DC"),
+            env,
+            rec,
+            LoopConfig(timeout_s=args.realtime_s, realtime=True),
+        )
+        k = storage.SAMPLE_COLUMNS.index("loop_period_s")
+        periods = np.array([r[k] for r in rec.samples[1:]]) * 1e3
+        q = np.percentile(periods, [1, 50, 99, 99.9])
+        print(
+            f"real-time loop, {args.realtime_s:g} s, {len(periods)} periods: mean"
+            f" {periods.mean():.3f} ms, p1 {q[0]:.3f}, p50 {q[1]:.3f}, p99 {q[2]:.3f},"
+            f" p99.9 {q[3]:.3f}, max {periods.max():.3f} ms; |p99 - 33.333| ="
+            f" {abs(q[2] - 1000 / 30):.3f} ms"
+        )
+
+
+if __name__ == "__main__":
+    main()
