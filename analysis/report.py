@@ -493,6 +493,15 @@ def _report_text(
         "Unit of analysis: the mean of each participant under each method; Table I gives "
         "the mean and SD (ddof 1) of those means over participants.",
         "",
+        "Definitions: duration from the first user input to the release (`trials.duration_s`); "
+        "travel distance, the length of the gripper's planar path over all samples of the "
+        "trial; proximity, the smallest distance from the gripper centre to the obstacle's "
+        "surface (negative inside it); cosine distance, 1 - cos of the angle between the raw "
+        "user command and the executed command (planar), averaged over the steps with user "
+        "input, x 1e-2. A step with input but a zero executed command counts as 1 "
+        f"({int(metrics.loc[metrics['used'], 'n_zero_cmd_steps'].sum())} such steps in the "
+        "analysed trials).",
+        "",
         "## Exclusions",
         "",
     ]

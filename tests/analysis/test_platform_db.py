@@ -41,7 +41,8 @@ def test_analysis_of_a_platform_database(tmp_path: Path) -> None:
     assert report_links(res.report_path) == files_under(tmp_path / "report") - {"report.md"}
 
     others = [Exclusion("participant", f"S{i:02d}", "not run yet") for i in range(4, 17)]
-    with pytest.warns(AnalysisWarning, match="undefined"):
+    with pytest.warns(AnalysisWarning) as caught:
         res = analyze(f"sqlite:///{db}", tmp_path / "r2", exclusions=others, figures=False)
+    assert any("the ANOVA is undefined" in str(w.message) for w in caught)
     anova = res.stats["duration_s"].anova.iloc[0]
     assert (anova["df1"], anova["df2"]) == (3, 6)

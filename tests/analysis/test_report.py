@@ -220,3 +220,26 @@ def test_cli_prints_missing_cell_warning(small_tables, make_db, tmp_path: Path) 
         )
     assert res.exit_code == 0, res.output
     assert "WARNING" in res.output and "P01 x OA" in res.output
+
+
+def test_plot_functions_draw_data_on_the_given_axes(full: AnalysisResult) -> None:
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    from analysis.figures import boxplot, trajectory_plot
+    from analysis.synthetic import environment_specs
+
+    fig, ax = plt.subplots()
+    assert boxplot(full.cell_means, "duration_s", levels=["DC", "NG", "LB", "OA"], ax=ax) is ax
+    points = [line for line in ax.lines if line.get_marker() == "o"]
+    assert sum(len(line.get_xdata()) for line in points) == 6 * 4
+    plt.close(fig)
+
+    samples = pd.DataFrame(
+        {"trial_id": [1, 1, 2, 2], "x_m": [0.1, 0.2, 0.3, 0.4], "y_m": [0.1, 0.2, 0.1, 0.3]}
+    )
+    ax = trajectory_plot(samples, environment_specs()["E1"])
+    paths = [c for c in ax.collections if isinstance(c, LineCollection)]
+    assert len(paths) == 1 and len(paths[0].get_segments()) == 2
+    assert len(ax.patches) >= 6  # table, three objects, obstacle, place
+    plt.close(ax.figure)
