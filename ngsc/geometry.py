@@ -1,7 +1,8 @@
 """Workspace geometry of the study task (paper, Section VII).
 
-The table frame: metres, origin at the workspace corner on the robot's right,
-x to the robot's left along the table edge, y away from the robot, z up. The
+The table frame: metres, origin at the workspace's near corner on the left
+of someone standing behind the robot, x to their right along the near edge,
+y away from the robot, z up (a right-handed frame). The
 workspace is the 50 cm x 50 cm square ``[0, 0.5] x [0, 0.5]`` over the table.
 The task is planar: the gripper moves in x, y at a fixed height and rotates
 about z (yaw ``phi``, 0 along +x).
