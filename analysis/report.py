@@ -147,6 +147,14 @@ def analyze(
         )
     notes += _integrity_notes(study, metrics)
     used = metrics[metrics["used"]]
+    for metric in METRICS:
+        empty = used[used[metric].isna()]
+        if len(empty):
+            notes.append(
+                f"{metric}: {len(empty)} used trial(s) have no value (e.g. no user input or no "
+                "samples) and do not enter that metric's means: trial id(s) "
+                + ", ".join(map(str, empty["trial_id"].head(20)))
+            )
 
     cell_means = _cell_means(used, subjects, levels)
     stats: dict[str, MetricStats] = {}
@@ -228,6 +236,12 @@ def _merge_metric_notes(stats: dict[str, MetricStats]) -> list[str]:
 def _integrity_notes(study: StudyData, metrics: pd.DataFrame) -> list[str]:
     """Warnings about the data themselves: sample counts, synthetic runs, schema version."""
     notes = []
+    studies = study.participants["study_id"].dropna().unique()
+    if len(studies) > 1:
+        notes.append(
+            f"the database holds {len(studies)} studies ({', '.join(map(str, studies))}); "
+            "they are analysed together"
+        )
     t = study.trials.set_index("trial_id")
     if "n_samples" in t:
         expected = t.loc[metrics["trial_id"], "n_samples"].to_numpy(dtype=float)
@@ -550,7 +564,7 @@ def _report_text(
     lines.append("")
     for b in breakdowns:
         lines += [
-            f"## Breakdown: {b.factor} = {b.level}",
+            f"## Breakdown: {b.factor.removesuffix('_index')} {b.level}",
             "",
             tables.table_one_markdown(b.table),
             "",
