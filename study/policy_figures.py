@@ -42,7 +42,7 @@ def policy_figures(
     grid_points: Annotated[int, typer.Option("--grid", min=2, help="Arrows per side.")] = 15,
 ) -> None:
     """Write <out>/policy_<env>_<phase>.png for each environment and phase."""
-    console = Console(stderr=True, highlight=False)
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
     names = env or sorted(ngsc.STUDY_ENVIRONMENTS)
     phases = phase or ["pick", "place"]
     unknown = [n for n in names if n not in ngsc.STUDY_ENVIRONMENTS]

@@ -221,7 +221,7 @@ def train_policy(
     ] = 1,
 ) -> None:
     """Generate demonstrations, learn V(s) by MaxEnt IOC, train the policy network."""
-    console = Console(stderr=True, highlight=False)
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
     params = PipelineParams(
         n_environments=environments,
         n_ioc_demos=ioc_demos,
