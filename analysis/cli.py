@@ -22,7 +22,6 @@ import typer
 from sqlalchemy.exc import SQLAlchemyError
 
 from analysis.errors import AnalysisWarning, Error
-from analysis.report import Exclusion, analyze
 
 
 def database_url(db: str) -> str:
@@ -38,7 +37,9 @@ def database_url(db: str) -> str:
 def analyze_command(
     db: Annotated[
         str,
-        typer.Option("--db", help="Study database: a SQLite file or any SQLAlchemy URL."),
+        typer.Option(
+            "--db", envvar="STUDY_DB", help="Study database: a SQLite file or any SQLAlchemy URL."
+        ),
     ] = "study.db",
     out: Annotated[
         Path,
@@ -84,7 +85,14 @@ def analyze_command(
         bool, typer.Option("--progress/--no-progress", help="Progress bar while loading.")
     ] = True,
 ) -> None:
-    """Write Table I, the ANOVA and post-hoc tables, the figures and report.md."""
+    """Write Table I, the ANOVA and post-hoc tables, the figures and report.md.
+
+    Example: study analyze --db study.db --out report/ --by-set
+    """
+    # Imported here: pandas, statsmodels, pingouin and matplotlib take seconds
+    # to import, which every other `study` command would otherwise pay.
+    from analysis.report import Exclusion, analyze
+
     try:
         exclusions = [Exclusion.parse("participant", e) for e in exclude_participant or []]
         exclusions += [Exclusion.parse("trial", e) for e in exclude_trial or []]

@@ -26,6 +26,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 from rich.table import Table
 
+from analysis.cli import analyze_command
 from study import errors
 from study.protocol import DEFAULT_PROTOCOL, load_protocol
 from study.storage import DEFAULT_DB
@@ -374,19 +375,7 @@ def export(
         console.print(f"{t.table}: {t.rows} rows -> {files}", markup=False)
 
 
-_STUB_SETTINGS = {"allow_extra_args": True, "ignore_unknown_options": True}
-
-
-@app.command(context_settings=_STUB_SETTINGS)
-def analyze() -> None:
-    """Reproduce the paper's Table I and figures from the database (not implemented yet).
-
-    Example: study analyze --db study.db --out report/
-    """
-    _console(stderr=True).print(
-        "error: study analyze is not implemented yet; it comes with the analysis issue"
-    )
-    raise typer.Exit(code=1)
+app.command("analyze")(analyze_command)
 
 
 @app.command("dry-run")

@@ -264,10 +264,3 @@ def test_export_writes_csv_and_parquet(study_db, tmp_path) -> None:
         app, ["export", "--db", str(db), "--out", str(tmp_path / "d"), "--format", "xlsx"]
     )
     assert bad.exit_code == 2
-
-
-@pytest.mark.parametrize("command", ["analyze"])
-def test_later_entry_points_say_they_are_not_implemented(command) -> None:
-    result = cli.invoke(app, [command, "--db", "x.db"])
-    assert result.exit_code == 1
-    assert "not implemented yet" in result.stderr
