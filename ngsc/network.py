@@ -21,9 +21,12 @@ samples, the value term on the first ``value_batch`` samples of each batch
 depends only on the obstacle and goal, which repeat across many samples).
 
 **Inference** (`NetworkPolicy`) needs only the trunk and the action head.
-Their weights are copied into numpy arrays and evaluated with plain matrix
-products: for the ~150 states of an NG step this is several times faster
-than a torch call, whose per-operator overhead dominates at that size.
+Their weights are copied into float32 numpy arrays and evaluated with plain
+matrix products, which for the ~150 states of an NG step is faster than a
+torch call (per-operator overhead) and leaves torch's global thread setting
+alone (see ``benchmarks/ngsc_network_step.py``). Like any numpy code, it
+wants ``OPENBLAS_NUM_THREADS=1`` in a loop that runs beside other work:
+threaded BLAS on matrices this small only adds contention.
 
 **Weights files** hold a plain dictionary (`FORMAT`, `FORMAT_VERSION`, the
 architecture, the state dict of tensors, and metadata) written by
@@ -181,7 +184,7 @@ class NetworkPolicy:
         self.metadata: dict[str, Any] = dict(metadata or {})
         trunk = [m for m in network.trunk if isinstance(m, nn.Linear)]
         self._layers = [
-            (m.weight.detach().double().numpy().T.copy(), m.bias.detach().double().numpy().copy())
+            (m.weight.detach().float().numpy().T.copy(), m.bias.detach().float().numpy().copy())
             for m in [*trunk, network.action_head]
         ]
 
@@ -190,20 +193,23 @@ class NetworkPolicy:
         p = s[:, 0:2]
         to_goal = (s[:, 6:8] - p) / _SCALE_M
         to_obs = (s[:, 4:6] - p) / _SCALE_M
-        x = np.empty((s.shape[0], N_INPUT_FEATURES))
-        x[:, 0:2] = (p - _CENTRE_M) / _SCALE_M
-        x[:, 2:4] = s[:, 2:4]
-        x[:, 4:6] = (s[:, 4:6] - _CENTRE_M) / _SCALE_M
-        x[:, 6:8] = (s[:, 6:8] - _CENTRE_M) / _SCALE_M
-        x[:, 8:10] = to_goal
-        x[:, 10:12] = to_obs
-        x[:, 12] = np.hypot(to_goal[:, 0], to_goal[:, 1])
-        x[:, 13] = np.hypot(to_obs[:, 0], to_obs[:, 1])
+        x64 = np.empty((s.shape[0], N_INPUT_FEATURES))
+        x64[:, 0:2] = (p - _CENTRE_M) / _SCALE_M
+        x64[:, 2:4] = s[:, 2:4]
+        x64[:, 4:6] = (s[:, 4:6] - _CENTRE_M) / _SCALE_M
+        x64[:, 6:8] = (s[:, 6:8] - _CENTRE_M) / _SCALE_M
+        x64[:, 8:10] = to_goal
+        x64[:, 10:12] = to_obs
+        x64[:, 12] = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        x64[:, 13] = np.hypot(to_obs[:, 0], to_obs[:, 1])
+        # float32 like the trained weights; SiLU as x (1 + tanh(x / 2)) / 2,
+        # which numpy evaluates faster than x / (1 + exp(-x)).
+        x = x64.astype(np.float32)
         *hidden, (w_out, b_out) = self._layers
         for w, b in hidden:
             x = x @ w + b
-            x = x / (1.0 + np.exp(-x))  # SiLU
-        head = x @ w_out + b_out
+            x *= 0.5 + 0.5 * np.tanh(0.5 * x)
+        head = (x @ w_out + b_out).astype(np.float64)
         out = np.empty((s.shape[0], 4))
         for sl in (slice(0, 2), slice(2, 4)):
             part = head[:, sl]
