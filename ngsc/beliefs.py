@@ -19,6 +19,7 @@ Two predictors, chosen by `BeliefParams.method`:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -54,16 +55,24 @@ class BeliefParams:
                 raise InvalidParameterError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
-def _softmax(logits: FloatArray) -> FloatArray:
-    z = np.exp(logits - logits.max())
-    out: FloatArray = z / z.sum()
-    return out
+def _softmax(logits: list[float]) -> FloatArray:
+    # A handful of goals per control step: plain floats cost less than numpy calls.
+    top = max(logits)
+    z = [math.exp(v - top) for v in logits]
+    total = sum(z)
+    return np.array([v / total for v in z])
+
+
+def _distances(position: FloatArray, goals: FloatArray) -> list[float]:
+    px, py = position.tolist()
+    return [math.hypot(gx - px, gy - py) for gx, gy in goals.tolist()]
 
 
 def distance_beliefs(position: FloatArray, goals: FloatArray, params: BeliefParams) -> FloatArray:
     """Inverse-distance beliefs ``b_g ∝ d_g^-k`` over ``goals`` (G, 2)."""
-    d = np.maximum(np.hypot(*(goals - position).T), params.min_distance_m)
-    return _softmax(-params.distance_power * np.log(d))
+    k = params.distance_power
+    floor = params.min_distance_m
+    return _softmax([-k * math.log(max(d, floor)) for d in _distances(position, goals)])
 
 
 def maxent_beliefs(
@@ -75,9 +84,12 @@ def maxent_beliefs(
 ) -> FloatArray:
     """Dragan & Srinivasa's MaxEnt beliefs with Euclidean cost-to-go (module docstring)."""
     beta = params.rationality_per_m
-    logits = -beta * (np.hypot(*(goals - position).T) - np.hypot(*(goals - start).T))
+    now, then = _distances(position, goals), _distances(start, goals)
+    logits = [-beta * (a - b) for a, b in zip(now, then, strict=True)]
     if prior is not None:
-        logits = logits + np.log(check_beliefs(prior, goals.shape[0]))
+        with np.errstate(divide="ignore"):
+            log_prior = np.log(check_beliefs(prior, goals.shape[0])).tolist()
+        logits = [v + lp for v, lp in zip(logits, log_prior, strict=True)]
     return _softmax(logits)
 
 

@@ -110,7 +110,7 @@ class StepContext:
         goals = np.asarray(self.goals, dtype=float)
         if goals.ndim != 2 or goals.shape[1] != 2 or goals.shape[0] < 1:
             raise InvalidStateError(f"goals must have shape (G >= 1, 2), got {goals.shape}")
-        if not np.all(np.isfinite(goals)):
+        if not _all_finite(goals):
             raise InvalidStateError(f"goals must be finite, got {goals.tolist()}")
         start = _check_vector(self.start_xy, 2, "start_xy")
         object.__setattr__(self, "goals", goals)
@@ -137,11 +137,16 @@ class ControlOutput:
     extras: dict[str, float] = field(default_factory=dict)
 
 
+def _all_finite(v: FloatArray) -> bool:
+    # A few elements: a Python loop costs a fraction of numpy's reduction call.
+    return all(map(math.isfinite, v.ravel().tolist()))
+
+
 def _check_vector(value: ArrayLike, n: int, name: str) -> FloatArray:
     v = np.asarray(value, dtype=float)
     if v.shape != (n,):
         raise InvalidStateError(f"{name} must have shape ({n},), got {v.shape}")
-    if not np.all(np.isfinite(v)):
+    if not _all_finite(v):
         raise InvalidStateError(f"{name} must be finite, got {v.tolist()}")
     return v
 
@@ -186,7 +191,7 @@ class Controller(ABC):
         else:
             b = check_beliefs(beliefs, context.goals.shape[0])
         out = self._step(pose_v, a_h, context, b)
-        if not np.all(np.isfinite(out.command)):
+        if not _all_finite(out.command):
             raise InvalidStateError(
                 f"{self.name} produced a non-finite command {out.command.tolist()} at pose"
                 f" {pose_v.tolist()} for user command {a_h.tolist()}"
