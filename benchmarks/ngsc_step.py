@@ -7,7 +7,9 @@ States are drawn from random valid environments with three objects (the
 pick phase, so NG computes F for three goals): 40 % of them within 10 cm of
 the obstacle, where the LWR augmentation is active, the rest anywhere in
 the workspace. DC runs on the same states in the same process as the
-floor: input checks, goal prediction and the output record. The figures
+floor: input checks, goal prediction and the output record. Each step is
+timed by the wall clock and by the thread's CPU clock; on a shared machine
+the wall-clock tail is mostly time spent waiting for the core. The figures
 go to benchmarks/RESULTS.md by hand, with this command.
 """
 
@@ -45,17 +47,25 @@ def make_cases(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, StepCont
     return cases
 
 
-def time_steps(name: str, cases: list, repeats: int) -> np.ndarray:
+def time_steps(name: str, cases: list) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step wall time and thread CPU time (microseconds).
+
+    The CPU time leaves out the time the process waits while another one
+    has the core, which on a shared machine is most of the wall-time tail.
+    """
     controller = make_controller(name, policy=AnalyticExpert())
     for pose, a_h, ctx in cases[:200]:  # warm-up
         controller.step(pose, a_h, ctx)
-    times = []
-    for _ in range(repeats):
-        for pose, a_h, ctx in cases:
-            t0 = time.perf_counter_ns()
-            controller.step(pose, a_h, ctx)
-            times.append(time.perf_counter_ns() - t0)
-    return np.array(times) / 1e3  # microseconds
+    wall, cpu = [], []
+    for pose, a_h, ctx in cases:
+        c0 = time.thread_time_ns()
+        t0 = time.perf_counter_ns()
+        controller.step(pose, a_h, ctx)
+        t1 = time.perf_counter_ns()
+        c1 = time.thread_time_ns()
+        wall.append(t1 - t0)
+        cpu.append(c1 - c0)
+    return np.array(wall) / 1e3, np.array(cpu) / 1e3
 
 
 def main() -> None:
@@ -65,15 +75,18 @@ def main() -> None:
     args = parser.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {0})  # one core, as the target says
+    load = os.getloadavg()
     cases = make_cases(args.steps, args.seed)
     rows = {}
     for name in ("DC", "NG"):
-        t = time_steps(name, cases, 1)
-        rows[name] = (np.median(t), np.percentile(t, 99), t.mean())
-    print(f"{'method':8} {'median us':>10} {'p99 us':>10} {'mean us':>10}  ({args.steps} steps)")
-    for name, (med, p99, mean) in rows.items():
-        print(f"{name:8} {med:10.1f} {p99:10.1f} {mean:10.1f}")
-    print(f"NG / DC median ratio: {rows['NG'][0] / rows['DC'][0]:.1f}x")
+        wall, cpu = time_steps(name, cases)
+        rows[name] = [q for t in (wall, cpu) for q in np.percentile(t, [50, 99])]
+    print(f"{args.steps} steps; microseconds per step")
+    print(f"{'method':8} {'wall med':>9} {'wall p99':>9} {'cpu med':>9} {'cpu p99':>9}")
+    for name, (w50, w99, c50, c99) in rows.items():
+        print(f"{name:8} {w50:9.1f} {w99:9.1f} {c50:9.1f} {c99:9.1f}")
+    print(f"NG / DC median ratio (wall): {rows['NG'][0] / rows['DC'][0]:.1f}x")
+    print(f"load average before: {load[0]:.2f}")
 
 
 if __name__ == "__main__":
