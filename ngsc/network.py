@@ -1,9 +1,20 @@
 """The learned robot policy of Section VI-A: a torch network with the paper's multi-loss.
 
-**Network** (`PolicyNetwork`). The state ``[p_gripper, cos phi, sin phi,
-p_obstacle, p_goal]`` is expanded inside the network into features that do
-not depend on where on the table the scene sits: the state centred and
-scaled, the goal and obstacle relative to the gripper, and their distances.
+**Network** (`PolicyNetwork`). It works in the goal frame: e, the unit
+direction from the gripper to the goal, and its left normal n. The state
+``[p_gripper, cos phi, sin phi, p_obstacle, p_goal]`` is expanded inside the
+network into 14 features: the obstacle relative to the gripper in that frame,
+the distances to goal and obstacle, the obstacle proximity
+``exp(-clearance / 3 cm)``, the side of the line to the goal the pole stands
+on, sharpened (``clip(8 sin, -1, 1)``; the demonstrations' choice of side
+follows it, see `ngsc.trajopt`), the positions on the table (for its
+border), and the heading in the frame. The action head's vectors are goal-frame
+coordinates, turned back into the table frame. Going to the goal is then a
+constant of the head, and what is left to learn is how the obstacle and the
+border bend it: in table coordinates, the network learned the goal direction
+within an epoch and the bend around the pole barely at all (the autonomous
+rollouts of such a network went as straight into the pole as a go-to-goal
+field).
 A trunk of two hidden layers gives the latent layer, from which three heads
 read:
 
@@ -39,6 +50,7 @@ The weights trained by ``study train-policy`` ship in ``ngsc/weights/``
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
@@ -52,6 +64,7 @@ from numpy.typing import NDArray
 from torch import nn
 
 from ngsc.errors import Error, InvalidParameterError
+from ngsc.geometry import OBSTACLE_RADIUS_M
 from ngsc.policy import STATE_DIM, check_states
 from ngsc.trajopt import Demonstration
 
@@ -61,6 +74,10 @@ FORMAT = "ngsc-policy-weights"
 FORMAT_VERSION = 1
 DEFAULT_WEIGHTS = "policy.pt"
 N_INPUT_FEATURES = 14
+#: gain of the sharpened side feature clip(k sin, -1, 1)
+_SIDE_GAIN = 8.0
+#: length scale of the obstacle proximity feature exp(-clearance / l)
+_PROXIMITY_M = 0.03
 #: table centre and half size (m): the scale of the network's inputs
 _CENTRE_M = 0.25
 _SCALE_M = 0.25
@@ -95,23 +112,39 @@ class NetworkConfig:
         return int(math.log2(self.grid_size / 4))
 
 
+def goal_frame(states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The unit direction to the goal e (N, 2) and its left normal n (N, 2)."""
+    to_goal = states[:, 6:8] - states[:, 0:2]
+    e = to_goal / (torch.linalg.vector_norm(to_goal, dim=1, keepdim=True) + 1e-6)
+    n = torch.stack([-e[:, 1], e[:, 0]], dim=1)
+    return e, n
+
+
 def input_features(states: torch.Tensor) -> torch.Tensor:
     """The network's input features (N, 14) from raw policy states (N, 8) (module docstring)."""
     p = states[:, 0:2]
     obs = states[:, 4:6]
     goal = states[:, 6:8]
-    to_goal = (goal - p) / _SCALE_M
-    to_obs = (obs - p) / _SCALE_M
+    e, n = goal_frame(states)
+    to_obs = obs - p
+    d_goal = torch.linalg.vector_norm(goal - p, dim=1, keepdim=True)
+    d_obs = torch.linalg.vector_norm(to_obs, dim=1, keepdim=True)
+    o_par = (to_obs * e).sum(dim=1, keepdim=True)
+    o_perp = (to_obs * n).sum(dim=1, keepdim=True)
+    heading = states[:, 2:4]
     return torch.cat(
         [
+            o_par / _SCALE_M,
+            o_perp / _SCALE_M,
+            d_goal / _SCALE_M,
+            d_obs / _SCALE_M,
+            torch.exp(-(d_obs - OBSTACLE_RADIUS_M) / _PROXIMITY_M),
+            torch.clamp(_SIDE_GAIN * o_perp / (d_obs + 1e-6), -1.0, 1.0),
             (p - _CENTRE_M) / _SCALE_M,
-            states[:, 2:4],
-            (obs - _CENTRE_M) / _SCALE_M,
             (goal - _CENTRE_M) / _SCALE_M,
-            to_goal,
-            to_obs,
-            torch.linalg.vector_norm(to_goal, dim=1, keepdim=True),
-            torch.linalg.vector_norm(to_obs, dim=1, keepdim=True),
+            (obs - _CENTRE_M) / _SCALE_M,
+            (heading * e).sum(dim=1, keepdim=True),
+            (heading * n).sum(dim=1, keepdim=True),
         ],
         dim=1,
     )
@@ -150,19 +183,25 @@ class PolicyNetwork(nn.Module):
         out: torch.Tensor = self.trunk(input_features(states))
         return out
 
-    @staticmethod
-    def action_from_latent(head: torch.Tensor) -> torch.Tensor:
-        v = nn.functional.normalize(head[:, 0:2], dim=1, eps=1e-9)
-        r = nn.functional.normalize(head[:, 2:4], dim=1, eps=1e-9)
+    def actions_from_latent(self, latent: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        """Actions (N, 4): the head's goal-frame vectors turned into the table frame."""
+        head = self.action_head(latent)
+        e, n = goal_frame(states)
+        v = head[:, 0:1] * e + head[:, 1:2] * n
+        r = head[:, 2:3] * e + head[:, 3:4] * n
+        v = nn.functional.normalize(v, dim=1, eps=1e-9)
+        r = nn.functional.normalize(r, dim=1, eps=1e-9)
         return torch.cat([v, r], dim=1)
 
     def forward(self, states: torch.Tensor) -> torch.Tensor:
         """Actions (N, 4) for states (N, 8)."""
-        return self.action_from_latent(self.action_head(self.latent(states)))
+        return self.actions_from_latent(self.latent(states), states)
 
-    def approach(self, latent: torch.Tensor) -> torch.Tensor:
-        """Predicted approach positions (N, 2) in metres."""
-        out: torch.Tensor = self.approach_head(latent) * _SCALE_M + _CENTRE_M
+    def approach(self, latent: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        """Predicted approach positions (N, 2) in metres (goal-frame offsets from the goal)."""
+        head = self.approach_head(latent) * _SCALE_M
+        e, n = goal_frame(states)
+        out: torch.Tensor = states[:, 6:8] + head[:, 0:1] * e + head[:, 1:2] * n
         return out
 
     def value_map(self, latent: torch.Tensor) -> torch.Tensor:
@@ -191,17 +230,25 @@ class NetworkPolicy:
     def actions(self, states: FloatArray) -> FloatArray:
         s = check_states(states)
         p = s[:, 0:2]
-        to_goal = (s[:, 6:8] - p) / _SCALE_M
-        to_obs = (s[:, 4:6] - p) / _SCALE_M
+        to_goal = s[:, 6:8] - p
+        d_goal = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        e = to_goal / (d_goal + 1e-6)[:, None]
+        n = np.stack([-e[:, 1], e[:, 0]], axis=1)
+        to_obs = s[:, 4:6] - p
+        d_obs = np.hypot(to_obs[:, 0], to_obs[:, 1])
+        o_perp = to_obs[:, 0] * n[:, 0] + to_obs[:, 1] * n[:, 1]
         x64 = np.empty((s.shape[0], N_INPUT_FEATURES))
-        x64[:, 0:2] = (p - _CENTRE_M) / _SCALE_M
-        x64[:, 2:4] = s[:, 2:4]
-        x64[:, 4:6] = (s[:, 4:6] - _CENTRE_M) / _SCALE_M
-        x64[:, 6:8] = (s[:, 6:8] - _CENTRE_M) / _SCALE_M
-        x64[:, 8:10] = to_goal
-        x64[:, 10:12] = to_obs
-        x64[:, 12] = np.hypot(to_goal[:, 0], to_goal[:, 1])
-        x64[:, 13] = np.hypot(to_obs[:, 0], to_obs[:, 1])
+        x64[:, 0] = (to_obs[:, 0] * e[:, 0] + to_obs[:, 1] * e[:, 1]) / _SCALE_M
+        x64[:, 1] = o_perp / _SCALE_M
+        x64[:, 2] = d_goal / _SCALE_M
+        x64[:, 3] = d_obs / _SCALE_M
+        x64[:, 4] = np.exp(-(d_obs - OBSTACLE_RADIUS_M) / _PROXIMITY_M)
+        x64[:, 5] = np.clip(_SIDE_GAIN * o_perp / (d_obs + 1e-6), -1.0, 1.0)
+        x64[:, 6:8] = (p - _CENTRE_M) / _SCALE_M
+        x64[:, 8:10] = (s[:, 6:8] - _CENTRE_M) / _SCALE_M
+        x64[:, 10:12] = (s[:, 4:6] - _CENTRE_M) / _SCALE_M
+        x64[:, 12] = s[:, 2] * e[:, 0] + s[:, 3] * e[:, 1]
+        x64[:, 13] = s[:, 2] * n[:, 0] + s[:, 3] * n[:, 1]
         # float32 like the trained weights; SiLU as x (1 + tanh(x / 2)) / 2,
         # which numpy evaluates faster than x / (1 + exp(-x)).
         x = x64.astype(np.float32)
@@ -211,9 +258,9 @@ class NetworkPolicy:
             x *= 0.5 + 0.5 * np.tanh(0.5 * x)
         head = (x @ w_out + b_out).astype(np.float64)
         out = np.empty((s.shape[0], 4))
-        for sl in (slice(0, 2), slice(2, 4)):
-            part = head[:, sl]
-            out[:, sl] = part / np.maximum(np.hypot(part[:, 0], part[:, 1]), 1e-9)[:, None]
+        for k in (0, 2):
+            vec = head[:, k : k + 1] * e + head[:, k + 1 : k + 2] * n
+            out[:, k : k + 2] = vec / np.maximum(np.hypot(vec[:, 0], vec[:, 1]), 1e-9)[:, None]
         return out
 
 
@@ -382,12 +429,13 @@ def train_network(
             sums = dict.fromkeys(("total", "action", "rotation", "approach", "value"), 0.0)
             for b in range(n_batches):
                 idx = order[b * params.batch_size : (b + 1) * params.batch_size]
-                z = net.latent(states[idx])
-                act = net.action_from_latent(net.action_head(z))
+                batch_states = states[idx]
+                z = net.latent(batch_states)
+                act = net.actions_from_latent(z, batch_states)
                 l_act = ((act[:, 0:2] - actions[idx, 0:2]) ** 2).sum(1).mean()
                 l_rot = ((act[:, 2:4] - actions[idx, 2:4]) ** 2).sum(1).mean()
                 m = pick[idx]
-                err = ((net.approach(z) - approach[idx]) ** 2).sum(1)
+                err = ((net.approach(z, batch_states) - approach[idx]) ** 2).sum(1)
                 l_app = (err * m).sum() / m.sum().clamp(min=1.0)
                 k = min(params.value_batch, len(idx))
                 v_pred = net.value_map(z[:k])
@@ -506,6 +554,11 @@ def default_weights_path() -> Path:
     return Path(str(resources.files("ngsc") / "weights" / DEFAULT_WEIGHTS))
 
 
+@functools.cache
 def load_default_policy() -> NetworkPolicy:
-    """The network policy trained and shipped with the package (offline)."""
+    """The network policy trained and shipped with the package (offline).
+
+    Loaded once per process and shared: `NetworkPolicy.actions` is a pure
+    function of its input, so every controller can use the same instance.
+    """
     return load_policy(default_weights_path())

@@ -1,9 +1,11 @@
 """Demonstrations for the learned policy: a Gauss-Newton trajectory optimizer (Section VI-A).
 
-A trajectory is T + 1 planar waypoints ``x_0 .. x_T``; ``x_0`` is the start
-and is fixed, the others are the variables of a nonlinear least-squares
-problem solved by `scipy.optimize.least_squares` (trust-region reflective,
-a damped Gauss-Newton method) with the analytic Jacobian of these residuals:
+A trajectory is T + 1 planar waypoints ``x_0 .. x_T``, T chosen so that
+segments are about ``segment_m`` long (the spacing of the approach); ``x_0``
+is the start and is fixed, the others are the variables of a nonlinear
+least-squares problem solved by `scipy.optimize.least_squares`
+(``method="lm"``, MINPACK's Levenberg-Marquardt: Gauss-Newton with damping)
+with the analytic Jacobian of these residuals:
 
 - **smoothness**: ``w_length (x_{t+1} - x_t)`` (short, evenly spaced) and
   ``w_accel (x_{t+1} - 2 x_t + x_{t-1})`` (no kinks);
@@ -24,12 +26,17 @@ The place phase has the same terms without the approach.
 Decisions the paper leaves open, and why:
 
 - **Which way around the obstacle.** The problem has two local optima when
-  the pole stands between start and goal. Both sides are optimized (the
-  initial path bends around the pole on the left, then on the right) and
-  the one with the lower cost is kept, so the demonstration is the better
-  of the two and, away from the tie, a function of the state: the network
-  regresses a field, and demonstrations that chose sides at random would
-  average into a field pointing at the pole.
+  the pole stands between start and goal. The initial path bends around
+  the pole on the side away from it: opposite to where the obstacle centre
+  lies relative to the line from the start to the goal (left on an exact
+  tie); the other side is tried only if that solution fails the acceptance
+  rule. The choice is then a function of the state that the network can
+  read (its input features hold the same sine, see `ngsc.network`), and it
+  stays the same along the trajectory (going around, the line to the goal
+  moves further from the pole). Demonstrations that chose the cheaper side
+  instead, or sides at random, switch sides along a boundary the network
+  cannot place sharply, and regress to a field that points at the pole
+  there: with the cheaper-side rule 17 % of autonomous rollouts collided.
 - **Rotation target.** Pick phase: the approach direction, so the fingers
   are aligned when the gripper arrives. Place phase: the direction of the
   final segment, by the same rule, because the policy state carries no
@@ -39,6 +46,12 @@ Decisions the paper leaves open, and why:
   obstacle (or, starting closer, never gets closer than its start) and
   stays inside the workspace; `Demonstration.accepted` says
   whether it was, and the generator counts the rejected ones.
+- **Number of waypoints.** T follows the length of the initial path, so
+  the segments are about as long as those of the approach. With a fixed T,
+  a short pick trajectory had to fit many short segments before the
+  approach's long ones, and the acceleration term made it back away from
+  the object to take a run-up: 3 % of the training labels pointed away
+  from the goal.
 - **Other objects** are not obstacles: the policy state knows only the
   obstacle and the goal (Section VI-A), so the demonstrations ignore them.
 """
@@ -72,8 +85,11 @@ FloatArray = NDArray[np.float64]
 class TrajOptParams:
     """Weights and shape of the trajectory optimizer; distances in metres."""
 
-    #: number of segments T (T + 1 waypoints)
-    n_segments: int = 30
+    #: segment length the number of segments T is chosen for (T + 1 waypoints):
+    #: T = ceil(initial path length / segment_m), within [min_segments, max_segments]
+    segment_m: float = 0.012
+    min_segments: int = 8
+    max_segments: int = 80
     w_length: float = 1.0
     w_accel: float = 4.0
     w_obstacle: float = 60.0
@@ -97,11 +113,14 @@ class TrajOptParams:
     tolerance: float = 1e-6
 
     def __post_init__(self) -> None:
-        if self.n_segments < 4:
-            raise InvalidParameterError(f"n_segments must be >= 4, got {self.n_segments}")
-        if not 1 <= self.approach_steps < self.n_segments:
+        if not 4 <= self.min_segments <= self.max_segments:
             raise InvalidParameterError(
-                f"approach_steps must be in [1, n_segments), got {self.approach_steps}"
+                "need 4 <= min_segments <= max_segments, got"
+                f" {self.min_segments}, {self.max_segments}"
+            )
+        if not 1 <= self.approach_steps < self.min_segments:
+            raise InvalidParameterError(
+                f"approach_steps must be in [1, min_segments), got {self.approach_steps}"
             )
         for name in (
             "w_length",
@@ -114,6 +133,7 @@ class TrajOptParams:
             "approach_distance_m",
             "goal_tolerance_m",
             "tolerance",
+            "segment_m",
         ):
             if not getattr(self, name) > 0:
                 raise InvalidParameterError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -164,6 +184,7 @@ class _Problem:
         pick: bool,
         params: TrajOptParams,
         workspace: Workspace,
+        n_segments: int,
     ) -> None:
         self.start = start
         self.goal = goal
@@ -171,7 +192,7 @@ class _Problem:
         self.pick = pick
         self.p = params
         self.ws = workspace
-        t = params.n_segments
+        t = n_segments
         self.n_pts = t  # variable waypoints x_1 .. x_T
         self.n_vars = 2 * t + (1 if pick else 0)
         # The linear residuals (length, acceleration, goal, approach without
@@ -272,7 +293,12 @@ class _Problem:
 
 
 def _initial_path(
-    start: FloatArray, goal: FloatArray, obstacle: Cylinder, side: float, params: TrajOptParams
+    start: FloatArray,
+    goal: FloatArray,
+    obstacle: Cylinder,
+    side: float,
+    params: TrajOptParams,
+    n_segments: int | None = None,
 ) -> FloatArray:
     """T + 1 points along start -> (around the obstacle on ``side``) -> goal."""
     d = goal - start
@@ -293,8 +319,29 @@ def _initial_path(
     poly = np.array(corners)
     seg = np.hypot(*np.diff(poly, axis=0).T)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
-    s = np.linspace(0.0, cum[-1], params.n_segments + 1)
+    if n_segments is None:
+        n_segments = int(
+            np.clip(math.ceil(cum[-1] / params.segment_m), params.min_segments, params.max_segments)
+        )
+    s = np.linspace(0.0, cum[-1], n_segments + 1)
     return np.stack([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])], axis=1)
+
+
+def _acceptable(
+    pts: FloatArray,
+    start: FloatArray,
+    goal: FloatArray,
+    obstacle: Cylinder,
+    params: TrajOptParams,
+    workspace: Workspace,
+) -> bool:
+    """The acceptance rule of the module docstring."""
+    clearance = min(params.accept_clearance_m, float(signed_distance(start, obstacle)) - 1e-3)
+    return bool(
+        np.hypot(*(pts[-1] - goal)) <= params.goal_tolerance_m
+        and np.min(signed_distance(pts, obstacle)) >= clearance
+        and np.all(workspace.contains(pts))
+    )
 
 
 def optimize_trajectory(
@@ -314,13 +361,18 @@ def optimize_trajectory(
     start = np.asarray(start, dtype=float)
     goal = np.asarray(goal, dtype=float)
     pick = phase == "pick"
-    problem = _Problem(start, goal, obstacle, pick, params, workspace)
     straight = _initial_path(start, goal, obstacle, 0.0, params)
     blocked = bool(np.min(signed_distance(straight, obstacle)) < params.clearance_m)
-    sides = (1.0, -1.0) if blocked else (0.0,)
-    best: tuple[float, FloatArray] | None = None
-    for side in sides:
-        path = _initial_path(start, goal, obstacle, side, params)
+    # Pass the pole on the side away from it: the side opposite to where the
+    # obstacle centre lies relative to the line start -> goal (left on a tie).
+    e = goal - start
+    o = obstacle.center - start
+    side = -1.0 if e[0] * o[1] - e[1] * o[0] > 0.0 else 1.0
+    sides = (side, -side) if blocked else (0.0,)
+    best: tuple[float, FloatArray, FloatArray] | None = None
+    for s in sides:
+        path = _initial_path(start, goal, obstacle, s, params)
+        problem = _Problem(start, goal, obstacle, pick, params, workspace, path.shape[0] - 1)
         z0 = path[1:].ravel()
         if pick:
             k = params.approach_steps
@@ -336,12 +388,12 @@ def optimize_trajectory(
             ftol=params.tolerance,
             gtol=params.tolerance,
         )
-        cost = float(sol.cost)
-        if best is None or cost < best[0]:
-            best = (cost, np.asarray(sol.x, dtype=float))
+        z = np.asarray(sol.x, dtype=float)
+        best = (float(sol.cost), problem.points(z), z)
+        if _acceptable(problem.points(z), start, goal, obstacle, params, workspace):
+            break  # the other side only when this one fails
     assert best is not None
-    cost, z = best
-    pts = problem.points(z)
+    cost, pts, z = best
     k = params.approach_steps
     if pick:
         theta = float(z[-1])
@@ -351,12 +403,7 @@ def optimize_trajectory(
         d = goal - pts[-1 - k]
         rotation = d / max(float(np.hypot(*d)), 1e-12)
         approach = pts[-1 - k].copy()
-    accepted = bool(
-        np.hypot(*(pts[-1] - goal)) <= params.goal_tolerance_m
-        and np.min(signed_distance(pts, obstacle))
-        >= min(params.accept_clearance_m, float(signed_distance(start, obstacle)) - 1e-3)
-        and np.all(workspace.contains(pts))
-    )
+    accepted = _acceptable(pts, start, goal, obstacle, params, workspace)
     return Demonstration(pts, goal, obstacle.center, phase, rotation, approach, cost, accepted)
 
 

@@ -66,8 +66,9 @@ def test_actions_are_unit_vectors() -> None:
 
 def test_heads_have_the_paper_shapes() -> None:
     net = PolicyNetwork(NetworkConfig(grid_size=32))
-    z = net.latent(torch.from_numpy(_states(5)).float())
-    assert net.approach(z).shape == (5, 2)
+    states = torch.from_numpy(_states(5)).float()
+    z = net.latent(states)
+    assert net.approach(z, states).shape == (5, 2)
     assert net.value_map(z).shape == (5, 32, 32)
 
 
