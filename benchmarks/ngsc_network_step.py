@@ -1,20 +1,22 @@
 """One NG control step with the learned network and 3 goals, beside the analytic policy.
 
-Runs NG (`ngsc.controllers`) at the start pose of the study environment E3
-(3 objects, the pick phase) and along a straight path toward the target,
-and prints the median and p99 step time for each policy, then where the
-network step's time goes: the policy call on the 3 x 49 states, and the rest
-of ComputeFisher and NG. One thread, as the trial loop runs it.
+The states are those of ``benchmarks/ngsc_step.py`` (random environments
+with three objects, 40 % of the states within 10 cm of the obstacle), on
+one core as there. NG runs with the analytic expert and with the shipped
+network on the same states, alternating blocks of 500 steps so that both
+see the same machine load. Then where the network step's time goes: the
+policy call on the 3 x 49 states of one step, in numpy (used) and in torch.
 
-    OMP_NUM_THREADS=1 python benchmarks/ngsc_network_step.py [--weights PATH] [--steps 3000]
+    OPENBLAS_NUM_THREADS=1 python benchmarks/ngsc_network_step.py [--weights PATH] [--steps N]
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import os
+import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -22,27 +24,27 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np
 import torch
 
-from ngsc import STUDY_ENVIRONMENTS, make_controller
-from ngsc.controllers import StepContext
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ngsc_step import make_cases
+
+from ngsc import make_controller
 from ngsc.network import load_default_policy, load_policy
 from ngsc.policy import AnalyticExpert, RobotPolicy
 
 
-def time_steps(policy: RobotPolicy, steps: int) -> np.ndarray:
-    env = STUDY_ENVIRONMENTS["E3"]
-    ctx = StepContext(env.object_positions(), env.obstacle, env.start.position)
-    ctrl = make_controller("NG", policy=policy, seed=0)
-    start, goal = env.start.position, env.target.center
-    out = np.empty(steps)
-    for k in range(-50, steps):  # 50 warm-up steps
-        f = (k % 200) / 200.0
-        p = start + f * (goal - start) * 0.9
-        pose = np.array([p[0], p[1], math.pi / 2])
-        t0 = time.perf_counter()
-        ctrl.step(pose, np.array([0.05, 0.08, 0.0]), ctx)
-        if k >= 0:
-            out[k] = time.perf_counter() - t0
-    return out * 1e3
+def time_steps(policies: dict[str, RobotPolicy], cases: list, block: int = 500) -> dict:
+    controllers = {k: make_controller("NG", policy=p, seed=0) for k, p in policies.items()}
+    for c in controllers.values():
+        for pose, a_h, ctx in cases[:200]:  # warm-up
+            c.step(pose, a_h, ctx)
+    times: dict[str, list[int]] = {k: [] for k in policies}
+    for a in range(0, len(cases), block):
+        for name, c in controllers.items():
+            for pose, a_h, ctx in cases[a : a + block]:
+                t0 = time.perf_counter_ns()
+                c.step(pose, a_h, ctx)
+                times[name].append(time.perf_counter_ns() - t0)
+    return {k: np.array(v) / 1e6 for k, v in times.items()}  # ms
 
 
 def time_policy_call(policy: RobotPolicy, repeats: int) -> np.ndarray:
@@ -59,36 +61,39 @@ def time_policy_call(policy: RobotPolicy, repeats: int) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--weights", default=None)
-    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--steps", type=int, default=10_000)
+    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {0})  # one core, as the target says
     torch.set_num_threads(1)
     network = load_policy(args.weights) if args.weights else load_default_policy()
-    print(f"numpy {np.__version__}, torch {torch.__version__}, one thread")
-    print("| policy | NG step median (ms) | NG step p99 (ms) |")
-    print("| --- | ---: | ---: |")
-    for name, policy in (("analytic expert", AnalyticExpert()), ("network", network)):
-        t = time_steps(policy, args.steps)
-        print(f"| {name} | {np.median(t):.3f} | {np.percentile(t, 99):.3f} |")
+    cases = make_cases(args.steps, args.seed)
+    print(f"numpy {np.__version__}, torch {torch.__version__}, one core, {args.steps} steps")
+    print("| NG step, 3 goals | median (ms) | p99 (ms) | mean (ms) |")
+    print("| --- | ---: | ---: | ---: |")
+    times = time_steps({"analytic expert": AnalyticExpert(), "network": network}, cases)
+    for name, t in times.items():
+        print(f"| {name} | {np.median(t):.3f} | {np.percentile(t, 99):.3f} | {t.mean():.3f} |")
     print()
-    print("| part of a network NG step (147 states) | median (ms) | p99 (ms) |")
+    print("| policy call on one step's 147 states | median (ms) | p99 (ms) |")
     print("| --- | ---: | ---: |")
-    call = time_policy_call(network, args.steps)
-    print(f"| network.actions, numpy | {np.median(call):.3f} | {np.percentile(call, 99):.3f} |")
+    n = min(args.steps, 3000)
+    call = time_policy_call(network, n)
+    print(f"| network, numpy (used) | {np.median(call):.3f} | {np.percentile(call, 99):.3f} |")
     states = torch.from_numpy(np.random.default_rng(0).uniform(0, 0.5, (147, 8))).float()
-    torch_t = np.empty(args.steps)
+    torch_t = np.empty(n)
     with torch.inference_mode():
-        for k in range(args.steps):
+        for k in range(n):
             t0 = time.perf_counter()
             network.network(states)
             torch_t[k] = (time.perf_counter() - t0) * 1e3
     print(
-        f"| same network in torch (not used) | {np.median(torch_t):.3f} |"
+        f"| network, torch (not used) | {np.median(torch_t):.3f} |"
         f" {np.percentile(torch_t, 99):.3f} |"
     )
-    expert = time_policy_call(AnalyticExpert(), args.steps)
-    print(
-        f"| analytic expert.actions | {np.median(expert):.3f} | {np.percentile(expert, 99):.3f} |"
-    )
+    expert = time_policy_call(AnalyticExpert(), n)
+    print(f"| analytic expert | {np.median(expert):.3f} | {np.percentile(expert, 99):.3f} |")
 
 
 if __name__ == "__main__":

@@ -21,10 +21,10 @@ OBSTACLE = make_obstacle(0.25, 0.25)
 @pytest.mark.parametrize("pick", [True, False])
 def test_jacobian_matches_central_differences(pick: bool) -> None:
     p = TrajOptParams()
-    prob = _Problem(
-        np.array([0.24, 0.05]), np.array([0.25, 0.45]), OBSTACLE, pick, p, TABLE_WORKSPACE
-    )
-    z = _initial_path(prob.start, prob.goal, OBSTACLE, 1.0, p)[1:].ravel()
+    start, goal = np.array([0.24, 0.05]), np.array([0.25, 0.45])
+    path = _initial_path(start, goal, OBSTACLE, 1.0, p)
+    prob = _Problem(start, goal, OBSTACLE, pick, p, TABLE_WORKSPACE, path.shape[0] - 1)
+    z = path[1:].ravel()
     z = z + np.random.default_rng(0).normal(0.0, 0.003, z.shape)
     if pick:
         z = np.append(z, 1.3)
@@ -55,6 +55,25 @@ def test_pick_goes_around_the_obstacle_and_approaches_straight() -> None:
     assert np.hypot(*demo.rotation) == pytest.approx(1.0)
 
 
+def test_short_pick_does_not_back_away_from_the_object() -> None:
+    # start 7.5 cm from the object, beyond the 6 cm approach point
+    start, goal = np.array([0.065, 0.381]), np.array([0.139, 0.371])
+    demo = optimize_trajectory(start, goal, OBSTACLE, "pick")
+    to_goal = goal - demo.waypoints[:-1]
+    to_goal /= np.hypot(to_goal[:, 0], to_goal[:, 1])[:, None]
+    assert demo.accepted
+    assert np.all(np.sum(demo.velocities() * to_goal, axis=1) > 0.0)
+
+
+def test_passes_the_pole_on_the_side_away_from_it() -> None:
+    # the pole stands just right of the line start -> goal (heading +y): go left (-x)
+    demo = optimize_trajectory(
+        np.array([0.26, 0.05]), np.array([0.26, 0.45]), make_obstacle(0.265, 0.25), "place"
+    )
+    closest = demo.waypoints[np.argmin(np.abs(demo.waypoints[:, 1] - 0.25))]
+    assert closest[0] < 0.265 - 0.025
+
+
 def test_place_reaches_goal_without_approach_terms() -> None:
     demo = optimize_trajectory(np.array([0.1, 0.1]), np.array([0.4, 0.4]), OBSTACLE, "place")
     assert demo.accepted and demo.phase == "place"
@@ -79,9 +98,9 @@ def test_progress_is_called_per_environment() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"n_segments": 2}, "n_segments must be >= 4, got 2"),
+        ({"min_segments": 2}, "need 4 <= min_segments <= max_segments, got 2, 80"),
         ({"w_goal": 0.0}, "w_goal must be > 0, got 0.0"),
-        ({"approach_steps": 40}, "approach_steps must be in"),
+        ({"approach_steps": 8}, r"approach_steps must be in \[1, min_segments\)"),
     ],
 )
 def test_bad_parameters_are_refused(kwargs: dict[str, float], message: str) -> None:
