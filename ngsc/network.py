@@ -78,6 +78,8 @@ N_INPUT_FEATURES = 14
 _SIDE_GAIN = 8.0
 #: length scale of the obstacle proximity feature exp(-clearance / l)
 _PROXIMITY_M = 0.03
+#: state columns of the table-frame features: gripper, goal, obstacle
+_TABLE_COLUMNS = [0, 1, 6, 7, 4, 5]
 #: table centre and half size (m): the scale of the network's inputs
 _CENTRE_M = 0.25
 _SCALE_M = 0.25
@@ -229,38 +231,43 @@ class NetworkPolicy:
 
     def actions(self, states: FloatArray) -> FloatArray:
         s = check_states(states)
-        p = s[:, 0:2]
-        to_goal = s[:, 6:8] - p
-        d_goal = np.hypot(to_goal[:, 0], to_goal[:, 1])
-        e = to_goal / (d_goal + 1e-6)[:, None]
-        n = np.stack([-e[:, 1], e[:, 0]], axis=1)
-        to_obs = s[:, 4:6] - p
-        d_obs = np.hypot(to_obs[:, 0], to_obs[:, 1])
-        o_perp = to_obs[:, 0] * n[:, 0] + to_obs[:, 1] * n[:, 1]
-        x64 = np.empty((s.shape[0], N_INPUT_FEATURES))
-        x64[:, 0] = (to_obs[:, 0] * e[:, 0] + to_obs[:, 1] * e[:, 1]) / _SCALE_M
-        x64[:, 1] = o_perp / _SCALE_M
-        x64[:, 2] = d_goal / _SCALE_M
-        x64[:, 3] = d_obs / _SCALE_M
-        x64[:, 4] = np.exp(-(d_obs - OBSTACLE_RADIUS_M) / _PROXIMITY_M)
-        x64[:, 5] = np.clip(_SIDE_GAIN * o_perp / (d_obs + 1e-6), -1.0, 1.0)
-        x64[:, 6:8] = (p - _CENTRE_M) / _SCALE_M
-        x64[:, 8:10] = (s[:, 6:8] - _CENTRE_M) / _SCALE_M
-        x64[:, 10:12] = (s[:, 4:6] - _CENTRE_M) / _SCALE_M
-        x64[:, 12] = s[:, 2] * e[:, 0] + s[:, 3] * e[:, 1]
-        x64[:, 13] = s[:, 2] * n[:, 0] + s[:, 3] * n[:, 1]
+        # `input_features` on 1-D columns: this runs inside every NG step,
+        # where a handful of (N, 2) temporaries cost as much as a layer.
+        px, py = s[:, 0], s[:, 1]
+        gx, gy = s[:, 6] - px, s[:, 7] - py
+        d_goal = np.hypot(gx, gy)
+        inv = 1.0 / (d_goal + 1e-6)
+        ex, ey = gx * inv, gy * inv  # e; the normal n is (-ey, ex)
+        ox, oy = s[:, 4] - px, s[:, 5] - py
+        d_obs = np.hypot(ox, oy)
+        o_perp = oy * ex - ox * ey
+        x = np.empty((N_INPUT_FEATURES, s.shape[0]), dtype=np.float32)
+        x[0] = (ox * ex + oy * ey) / _SCALE_M
+        x[1] = o_perp / _SCALE_M
+        x[2] = d_goal / _SCALE_M
+        x[3] = d_obs / _SCALE_M
+        x[4] = np.exp((OBSTACLE_RADIUS_M - d_obs) / _PROXIMITY_M)
+        x[5] = np.clip(_SIDE_GAIN * o_perp / (d_obs + 1e-6), -1.0, 1.0)
+        x[6:12] = ((s[:, _TABLE_COLUMNS] - _CENTRE_M) / _SCALE_M).T
+        x[12] = s[:, 2] * ex + s[:, 3] * ey
+        x[13] = s[:, 3] * ex - s[:, 2] * ey
         # float32 like the trained weights; SiLU as x (1 + tanh(x / 2)) / 2,
         # which numpy evaluates faster than x / (1 + exp(-x)).
-        x = x64.astype(np.float32)
+        h = x.T
         *hidden, (w_out, b_out) = self._layers
         for w, b in hidden:
-            x = x @ w + b
-            x *= 0.5 + 0.5 * np.tanh(0.5 * x)
-        head = (x @ w_out + b_out).astype(np.float64)
+            h = h @ w
+            h += b
+            h *= 0.5 + 0.5 * np.tanh(0.5 * h)
+        head = (h @ w_out + b_out).astype(np.float64)
         out = np.empty((s.shape[0], 4))
         for k in (0, 2):
-            vec = head[:, k : k + 1] * e + head[:, k + 1 : k + 2] * n
-            out[:, k : k + 2] = vec / np.maximum(np.hypot(vec[:, 0], vec[:, 1]), 1e-9)[:, None]
+            a, c = head[:, k], head[:, k + 1]
+            vx = a * ex - c * ey
+            vy = a * ey + c * ex
+            inv = 1.0 / np.maximum(np.hypot(vx, vy), 1e-9)
+            out[:, k] = vx * inv
+            out[:, k + 1] = vy * inv
         return out
 
 
