@@ -15,7 +15,7 @@ Everything follows from ``--seed``: the same seed on the same machine gives
 the same losses. Register it in the main CLI with
 ``app.command("train-policy")(train_policy.train_policy)``.
 
-Example (the shipped weights; about 25 minutes on one core)::
+Example (the shipped weights; about 4 minutes on an idle 2-core machine)::
 
     study train-policy --seed 0 --workers 2 --out ngsc/weights/policy.pt
 
