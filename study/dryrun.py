@@ -28,12 +28,13 @@ Example::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
 import time
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -229,7 +230,7 @@ def dry_run(
     try:
         jobs = [(db_target, code, pf.canonical_json) for code in codes]
         ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(max(1, min(workers, len(codes)))) as pool:
+        with _one_thread_per_worker(), ctx.Pool(max(1, min(workers, len(codes)))) as pool:
             pending = pool.imap_unordered(_run_participant, jobs)
             while len(runs) < len(jobs):
                 try:
@@ -253,6 +254,30 @@ def dry_run(
     return DryRunResult(
         url, sorted(runs, key=lambda r: r.code), time.perf_counter() - started, resumed, report
     )
+
+
+#: thread-pool sizes of the numerical libraries, read when a worker imports them
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def _one_thread_per_worker() -> Iterator[None]:
+    """Start workers with single-threaded BLAS and OpenMP.
+
+    Each worker's matrices are tiny; with a thread pool per library per
+    process, the workers' idle threads spin for the cores the other workers
+    need, which cost several times the work itself here.
+    """
+    saved = {k: os.environ.get(k) for k in _THREAD_VARIABLES}
+    os.environ.update({k: "1" for k in _THREAD_VARIABLES})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _has_study(url: str) -> bool:
