@@ -37,14 +37,14 @@ def time_steps(policies: dict[str, RobotPolicy], cases: list, block: int = 500) 
     for c in controllers.values():
         for pose, a_h, ctx in cases[:200]:  # warm-up
             c.step(pose, a_h, ctx)
-    times: dict[str, list[int]] = {k: [] for k in policies}
+    times: dict[str, list[tuple[int, int]]] = {k: [] for k in policies}
     for a in range(0, len(cases), block):
         for name, c in controllers.items():
             for pose, a_h, ctx in cases[a : a + block]:
-                t0 = time.perf_counter_ns()
+                t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
                 c.step(pose, a_h, ctx)
-                times[name].append(time.perf_counter_ns() - t0)
-    return {k: np.array(v) / 1e6 for k, v in times.items()}  # ms
+                times[name].append((time.perf_counter_ns() - t0, time.thread_time_ns() - c0))
+    return {k: np.array(v) / 1e6 for k, v in times.items()}  # ms, columns wall and CPU
 
 
 def time_policy_call(policy: RobotPolicy, repeats: int) -> np.ndarray:
@@ -70,11 +70,17 @@ def main() -> None:
     network = load_policy(args.weights) if args.weights else load_default_policy()
     cases = make_cases(args.steps, args.seed)
     print(f"numpy {np.__version__}, torch {torch.__version__}, one core, {args.steps} steps")
-    print("| NG step, 3 goals | median (ms) | p99 (ms) | mean (ms) |")
-    print("| --- | ---: | ---: | ---: |")
+    print(
+        "| NG step, 3 goals | wall median (ms) | wall p99 (ms) | CPU median (ms) | CPU p99 (ms) |"
+    )
+    print("| --- | ---: | ---: | ---: | ---: |")
     times = time_steps({"analytic expert": AnalyticExpert(), "network": network}, cases)
     for name, t in times.items():
-        print(f"| {name} | {np.median(t):.3f} | {np.percentile(t, 99):.3f} | {t.mean():.3f} |")
+        wall, cpu = t[:, 0], t[:, 1]
+        print(
+            f"| {name} | {np.median(wall):.3f} | {np.percentile(wall, 99):.3f} |"
+            f" {np.median(cpu):.3f} | {np.percentile(cpu, 99):.3f} |"
+        )
     print()
     print("| policy call on one step's 147 states | median (ms) | p99 (ms) |")
     print("| --- | ---: | ---: |")
