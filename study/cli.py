@@ -463,8 +463,12 @@ def dry_run(
 
 
 from study.devices_cli import devices as _devices  # noqa: E402
+from study.policy_figures import policy_figures as _policy_figures  # noqa: E402
+from study.train_policy import train_policy as _train_policy  # noqa: E402
 
 app.command("devices")(_devices)
+app.command("train-policy")(_train_policy)
+app.command("policy-figures")(_policy_figures)
 
 
 if __name__ == "__main__":

@@ -41,7 +41,12 @@ def policy_figures(
     ] = None,
     grid_points: Annotated[int, typer.Option("--grid", min=2, help="Arrows per side.")] = 15,
 ) -> None:
-    """Write <out>/policy_<env>_<phase>.png for each environment and phase."""
+    """Write <out>/policy_<env>_<phase>.png for each environment and phase.
+
+    The network's field beside the LWR field, and the F^-1 ellipses (Figs. 4, 6).
+
+    Example: study policy-figures --env E1 --phase pick --out figures/
+    """
     console = Console(stderr=True, highlight=False, soft_wrap=True)
     names = env or sorted(ngsc.STUDY_ENVIRONMENTS)
     phases = phase or ["pick", "place"]

@@ -220,7 +220,12 @@ def train_policy(
         int, typer.Option("--workers", min=1, help="Processes for the demonstrations.")
     ] = 1,
 ) -> None:
-    """Generate demonstrations, learn V(s) by MaxEnt IOC, train the policy network."""
+    """Generate demonstrations, learn V(s) by MaxEnt IOC, train the policy network.
+
+    Reproducible from the seed; writes the weights and a .json of their metadata.
+
+    Example: study train-policy --seed 0 --workers 2 --out ngsc/weights/policy.pt
+    """
     console = Console(stderr=True, highlight=False, soft_wrap=True)
     params = PipelineParams(
         n_environments=environments,

@@ -17,7 +17,18 @@ from tests.study.conftest import PAPER_PROTOCOL, mutate
 
 cli = CliRunner()
 
-COMMANDS = ["init", "schedule", "run", "status", "export", "analyze", "dry-run"]
+COMMANDS = [
+    "init",
+    "schedule",
+    "run",
+    "status",
+    "export",
+    "analyze",
+    "dry-run",
+    "devices",
+    "train-policy",
+    "policy-figures",
+]
 
 
 @pytest.mark.parametrize("command", COMMANDS)
