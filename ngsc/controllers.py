@@ -5,7 +5,9 @@ rad/s) at gripper pose ``[x, y, phi]`` into the executed command ``u`` of the
 same form, and reports its internals (``F_inv``, ``alpha``, beliefs, the
 robot action) for logging. Build one by name with `make_controller`.
 
-Every controller leaves the speed to the user (paper, Section VII): the
+NG and LB consult the robot policy: the learned network shipped with the
+package by default (`default_policy`), or any `ngsc.policy.RobotPolicy`
+passed in. Every controller leaves the speed to the user (paper, Section VII): the
 planar part of ``u`` is never longer than that of ``a_h``, and the yaw rate
 is never faster than the user's. Yaw is passed through unchanged by DC, NG
 and OA (see `ngsc.fisher` for why F covers position only); LB blends it like
@@ -159,6 +161,8 @@ class Controller(ABC):
     """One control method. `step` validates its input, then calls `_step`."""
 
     name: ClassVar[str]
+    #: whether the method consults the robot policy (NG and LB do)
+    uses_policy: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -166,10 +170,17 @@ class Controller(ABC):
         policy: RobotPolicy | None = None,
         seed: int = 0,
     ) -> None:
+        """``policy`` defaults to the shipped network (`ngsc.network`) for NG and LB.
+
+        DC and OA never consult a policy; they get the analytic expert, which
+        costs nothing to build, so that ``self.policy`` is always set.
+        """
         if seed < 0:
             raise InvalidParameterError(f"seed must be >= 0, got {seed}")
         self.params = params
-        self.policy: RobotPolicy = policy if policy is not None else AnalyticExpert()
+        if policy is None:
+            policy = default_policy() if self.uses_policy else AnalyticExpert()
+        self.policy: RobotPolicy = policy
         self.seed = seed
 
     def step(
@@ -215,6 +226,18 @@ class DirectControl(Controller):
         return ControlOutput(a_h.copy(), a_h, np.eye(2), 0.0, beliefs)
 
 
+def default_policy() -> RobotPolicy:
+    """The learned network of the paper (Section VI), loaded from the shipped weights.
+
+    Imported on first use, so that DC, OA and the geometry do not pay for
+    torch; raises `ngsc.network.WeightsError` if the weights are missing or
+    damaged (never a silent fallback: a study must know which policy it ran).
+    """
+    from ngsc.network import load_default_policy
+
+    return load_default_policy()
+
+
 class NaturalGradient(Controller):
     """NG, Algorithm 1: ``F^-1 = sum_g b_g F_g^-1``, ``u = F^-1 a_h`` (Eq. 5).
 
@@ -225,6 +248,7 @@ class NaturalGradient(Controller):
     """
 
     name = "NG"
+    uses_policy = True
 
     def __init__(
         self,
@@ -265,6 +289,7 @@ class LinearBlending(Controller):
     """
 
     name = "LB"
+    uses_policy = True
 
     def _step(
         self, pose: FloatArray, a_h: FloatArray, context: StepContext, beliefs: FloatArray

@@ -28,6 +28,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from threadpoolctl import threadpool_limits
+
 import ngsc
 from ngsc.controllers import make_controller
 from ngsc.policy import AnalyticExpert, RobotPolicy
@@ -137,8 +139,12 @@ class PyBulletRunner:
     device: InputDevice | None = None
     keys: KeyBuffer = field(default_factory=KeyBuffer)
     _policies: dict[str, tuple[RobotPolicy, str]] = field(default_factory=dict)
+    _thread_limits: Any = None
 
     def open(self) -> None:
+        # The policy's matrices are tiny: a BLAS thread pool only adds
+        # hand-offs, and its idle threads spin for the core the loop needs.
+        self._thread_limits = threadpool_limits(limits=1)
         config = self.scene_config or SceneConfig(gui=self.gui)
         self.scene = Scene(config).connect()
 
@@ -235,6 +241,9 @@ class PyBulletRunner:
         if self.scene is not None:
             self.scene.disconnect()
             self.scene = None
+        if self._thread_limits is not None:
+            self._thread_limits.restore_original_limits()
+            self._thread_limits = None
 
 
 def make_runner(
