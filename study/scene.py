@@ -188,10 +188,10 @@ class CameraConfig:
     direction is hard to judge, unlike a top-down map.
     """
 
-    distance_m: float = 1.2
+    distance_m: float = 0.9
     yaw_deg: float = -90.0
-    pitch_deg: float = -72.0
-    target_world_m: tuple[float, float, float] = (0.56, 0.0, 0.0)
+    pitch_deg: float = -68.0
+    target_world_m: tuple[float, float, float] = (0.6, 0.0, 0.0)
     fov_deg: float = 60.0
 
 
