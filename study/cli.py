@@ -206,6 +206,14 @@ def run(
         bool,
         typer.Option(help="Treat a trial still marked running by another process as dead."),
     ] = False,
+    device: Annotated[
+        str | None,
+        typer.Option(
+            "--device",
+            envvar="STUDY_DEVICE",
+            help="Input device: joystick (default) or keyboard (a pilot without a joystick).",
+        ),
+    ] = None,
     runner: Annotated[str, typer.Option(hidden=True, help="Trial runner (tests only).")] = (
         "pybullet"
     ),
@@ -216,7 +224,7 @@ def run(
     aborted with its reason, and the trial runs again; completed trials
     are never touched.
 
-    Example: study run --participant P01 --db study.db
+    Example: study run --participant P01 --db study.db --device keyboard
     """
     from study.runner import load_runner
     from study.session import TrialReport, run_participant, validate_participant_code
@@ -224,7 +232,8 @@ def run(
     console = _console()
     try:
         validate_participant_code(participant)
-        trial_runner = load_runner(runner)
+        options = {"device": device} if device is not None and runner == "pybullet" else {}
+        trial_runner = load_runner(runner, **options)
     except errors.Error as e:
         _fail(e)
     if runner == "scripted":

@@ -41,8 +41,9 @@ import ngsc
 from ngsc.geometry import Cylinder, Environment, Pose
 from study.errors import ProtocolError
 
-#: Where the paper's protocol lives in the repository.
-DEFAULT_PROTOCOL = Path("protocols/ngsc_2020.toml")
+#: The paper's protocol, in the repository's protocols/ folder (absolute, so
+#: commands find it from any working directory).
+DEFAULT_PROTOCOL = Path(__file__).resolve().parents[1] / "protocols" / "ngsc_2020.toml"
 
 _NAME = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
 
@@ -453,7 +454,9 @@ def load_protocol(path: str | os.PathLike[str]) -> ProtocolFile:
     protocol = parse_protocol(data, source)
     canonical = canonical_json(protocol)
     digest = hashlib.sha256(canonical.encode("utf-8")).hexdigest()
-    return ProtocolFile(protocol, source, toml_text, canonical, digest)
+    # The absolute path is what the study records, so that resuming from
+    # another working directory reads the same file again.
+    return ProtocolFile(protocol, str(p.resolve()), toml_text, canonical, digest)
 
 
 def environment_spec(env: Environment) -> dict[str, Any]:

@@ -275,3 +275,10 @@ def test_export_writes_csv_and_parquet(study_db, tmp_path) -> None:
         app, ["export", "--db", str(db), "--out", str(tmp_path / "d"), "--format", "xlsx"]
     )
     assert bad.exit_code == 2
+
+
+def test_run_refuses_an_unknown_device(study_db) -> None:
+    db, _ = study_db
+    result = cli.invoke(app, ["run", "--participant", "P01", "--db", str(db), "--device", "wheel"])
+    assert result.exit_code == 1
+    assert "device must be one of joystick, keyboard, scripted, got 'wheel'" in result.stderr
