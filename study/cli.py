@@ -472,12 +472,36 @@ def dry_run(
 
 
 from study.devices_cli import devices as _devices  # noqa: E402
-from study.policy_figures import policy_figures as _policy_figures  # noqa: E402
-from study.train_policy import train_policy as _train_policy  # noqa: E402
 
 app.command("devices")(_devices)
-app.command("train-policy")(_train_policy)
-app.command("policy-figures")(_policy_figures)
+
+# train-policy and policy-figures need torch and matplotlib, which take a few
+# seconds to import; every other command would pay for them if their options
+# were declared here. These entries hand their arguments (--help included)
+# to the commands' own typer apps, imported only when called.
+_FORWARD = {"allow_extra_args": True, "ignore_unknown_options": True}
+
+
+@app.command("train-policy", context_settings=_FORWARD, add_help_option=False)
+def train_policy(ctx: typer.Context) -> None:
+    """Generate demonstrations, learn V(s) by MaxEnt IOC, train the policy network.
+
+    Example: study train-policy --seed 0 --workers 2 --out ngsc/weights/policy.pt
+    """
+    from study.train_policy import app as command
+
+    command(args=ctx.args, prog_name="study train-policy")
+
+
+@app.command("policy-figures", context_settings=_FORWARD, add_help_option=False)
+def policy_figures(ctx: typer.Context) -> None:
+    """The policy's vector field beside the LWR field, and F^-1 ellipses, as PNG.
+
+    Example: study policy-figures --env E1 --phase pick --out figures/
+    """
+    from study.policy_figures import app as command
+
+    command(args=ctx.args, prog_name="study policy-figures")
 
 
 if __name__ == "__main__":
