@@ -378,10 +378,12 @@ def _readonly(a: ArrayLike, shape: tuple[int | None, ...], name: str) -> FloatAr
     fits = v.ndim == len(shape) and all(
         n is None or n == m for n, m in zip(shape, v.shape, strict=True)
     )
+    # Three of these run every control step: a Python loop over the handful
+    # of floats costs a fraction of numpy's isfinite-and-reduce.
     if not fits:
         want = "(" + ", ".join("n" if n is None else str(n) for n in shape) + ")"
         raise ParticipantConfigError(f"{name} must have shape {want}, got {v.shape}")
-    if not np.all(np.isfinite(v)):
+    if not all(map(math.isfinite, v.ravel().tolist())):
         raise ParticipantConfigError(f"{name} must be finite, got {v.tolist()}")
     v.setflags(write=False)
     return v

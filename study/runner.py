@@ -110,7 +110,10 @@ class TrialRunner(Protocol):
 
 def _floats(name: str, values: Any, n: int | None) -> list[float]:
     try:
-        out = [float(v) for v in values]
+        if isinstance(values, np.ndarray):  # tolist: no numpy scalar per element
+            out = [float(v) for v in values.ravel().tolist()]
+        else:
+            out = [float(v) for v in values]
     except TypeError:  # nested (a 2x2 matrix) or a numpy array of another shape
         out = [float(v) for v in np.asarray(values, dtype=float).reshape(-1)]
     if n is not None and len(out) != n:

@@ -126,7 +126,11 @@ _A2 = math.atan2(*_FORE)
 #: joint limits of the 7 arm joints (URDF)
 JOINT_LOWER = np.array([-2.9671, -1.8326, -2.9671, -3.1416, -2.9671, -0.0873, -2.9671])
 JOINT_UPPER = np.array([2.9671, 1.8326, 2.9671, 0.0, 2.9671, 3.8223, 2.9671])
+_LOWER = JOINT_LOWER.tolist()
+_UPPER = JOINT_UPPER.tolist()
+_Q7_LOWER, _Q7_UPPER = _LOWER[6], _UPPER[6]
 ARM_JOINTS = tuple(range(7))
+_ARM_JOINT_LIST = list(ARM_JOINTS)
 FINGER_JOINTS = (9, 10)
 GRASP_LINK = 11  # panda_grasptarget
 FINGER_OPEN_M = 0.04
@@ -161,10 +165,12 @@ def panda_ik(
     # hand yaw = q1 - q7 + pi/4 (the hand is mounted at -pi/4 on the flange)
     base = _wrap(q1 + math.pi / 4 - world_yaw_rad)
     candidates = [base + k * math.pi for k in (-2, -1, 0, 1, 2)]
-    inside = [q for q in candidates if JOINT_LOWER[6] <= q <= JOINT_UPPER[6]]
+    inside = [q for q in candidates if _Q7_LOWER <= q <= _Q7_UPPER]
     q7 = min(inside, key=lambda q: abs(q - q7_now))
-    q = np.array([q1, q2, 0.0, q4, 0.0, q6, q7])
-    return np.clip(q, JOINT_LOWER, JOINT_UPPER)
+    # Clipped on Python floats: this runs every control step, and numpy's
+    # per-call overhead on seven numbers is most of the function's cost.
+    q = [q1, q2, 0.0, q4, 0.0, q6, q7]
+    return np.array([min(max(v, lo), hi) for v, lo, hi in zip(q, _LOWER, _UPPER, strict=True)])
 
 
 # --- colours and the camera ---------------------------------------------------------------
@@ -381,8 +387,14 @@ class Scene:
         wx, wy = f.to_world(x_m, y_m)
         q = panda_ik(wx, wy, f.gripper_height_m, f.yaw_to_world(yaw_rad), float(self._q[6]))
         try:
-            for j in ARM_JOINTS:
-                p.resetJointState(self.robot, j, float(q[j]), physicsClientId=cid)
+            # one call for the 7 joints (zero velocity, as resetJointState sets)
+            p.resetJointStatesMultiDof(
+                self.robot,
+                _ARM_JOINT_LIST,
+                [[v] for v in q.tolist()],
+                [[0.0]] * 7,
+                physicsClientId=cid,
+            )
             state = p.getLinkState(
                 self.robot, GRASP_LINK, computeForwardKinematics=True, physicsClientId=cid
             )
