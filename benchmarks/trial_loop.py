@@ -2,9 +2,12 @@
 
 Run: /work/venv/bin/python benchmarks/trial_loop.py [--realtime-s 30]
 
-1. A headless NG trial (scripted device, E1, analytic policy) step by step,
-   against `pybullet.calculateInverseKinematics` (PyBullet's defaults) plus
-   resetting the 7 arm joints along the same gripper path, in the same run.
+1. A headless NG trial (scripted device, E1, the shipped network) step by
+   step, against `pybullet.calculateInverseKinematics` (PyBullet's defaults)
+   plus resetting the 7 arm joints along the same gripper path, in the same
+   run. The time spent inside the NG controller's step and inside its
+   network call are reported too, against the same reference: they show how
+   much of the trial step the assistance itself costs.
 2. The real-time loop (DC, an idle scripted device forced to real time):
    the measured period over ``--realtime-s`` seconds.
 """
@@ -14,6 +17,8 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -25,19 +30,44 @@ from study.scene import ARM_JOINTS, GRASP_LINK, Scene, SceneConfig
 from study.trial_loop import LoopConfig, run_trial
 
 
-def ng_trial(scene: Scene, env: ngsc.Environment) -> tuple[float, int, np.ndarray]:
+class Timed:
+    """Wraps a callable and adds up the seconds spent in it."""
+
+    def __init__(self, fn: Callable[..., Any]) -> None:
+        self.fn = fn
+        self.seconds = 0.0
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            self.seconds += time.perf_counter() - t0
+
+
+def ng_trial(
+    scene: Scene, env: ngsc.Environment, parts: dict[str, float] | None = None
+) -> tuple[float, int, np.ndarray]:
+    """(seconds, steps, gripper path) of one NG trial; ``parts`` gets the controller's share."""
     rec = TrialRecorder(None, 1)
     scene.set_environment(env)
+    controller = ngsc.make_controller("NG")
+    if parts is not None:
+        step = controller.step = Timed(controller.step)  # type: ignore[method-assign]
+        network = controller.policy.actions = Timed(controller.policy.actions)  # type: ignore[method-assign]
     t0 = time.perf_counter()
     run_trial(
         scene,
         ScriptedDevice(GoalSeeker()),
-        ngsc.make_controller("NG"),
+        controller,
         env,
         rec,
         LoopConfig(realtime=False),
     )
     dt = time.perf_counter() - t0
+    if parts is not None:
+        parts["controller"] = step.seconds
+        parts["network"] = network.seconds
     i = storage.SAMPLE_COLUMNS.index("x_m")
     path = np.array([r[i : i + 3] for r in rec.samples], dtype=float)  # x_m, y_m, yaw_rad
     return dt, len(rec.samples), path
@@ -70,17 +100,26 @@ def main() -> None:
     args = ap.parse_args()
     env = ngsc.STUDY_ENVIRONMENTS["E1"]
     with Scene(SceneConfig(gui=False)) as scene:
-        ratios, trial_ms, bare_ms = [], [], []
+        ratios, trial_ms, bare_ms, ctrl_ms, net_ms = [], [], [], [], []
         for _ in range(args.repeats):
-            dt, n, path = ng_trial(scene, env)
+            parts: dict[str, float] = {}
+            dt, n, path = ng_trial(scene, env, parts)
             db = bare_ik(scene, path)
             trial_ms.append(dt / n * 1e3)
             bare_ms.append(db / n * 1e3)
+            ctrl_ms.append(parts["controller"] / n * 1e3)
+            net_ms.append(parts["network"] / n * 1e3)
             ratios.append(dt / db)
+        ref = float(np.median(bare_ms))
         print(
             f"NG trial: {n} steps; per step {np.median(trial_ms):.3f} ms (median of"
-            f" {args.repeats}); bare IK + joint reset {np.median(bare_ms):.3f} ms;"
+            f" {args.repeats}); bare IK + joint reset {ref:.3f} ms;"
             f" ratio {np.median(ratios):.2f}x (min {min(ratios):.2f}, max {max(ratios):.2f})"
+        )
+        print(
+            f"  of which the NG controller step {np.median(ctrl_ms):.3f} ms"
+            f" ({np.median(ctrl_ms) / ref:.2f}x the reference), its network call"
+            f" {np.median(net_ms):.3f} ms ({np.median(net_ms) / ref:.2f}x)"
         )
         rec = TrialRecorder(None, 1)
         scene.set_environment(env)
