@@ -15,6 +15,7 @@ Run: /work/venv/bin/python benchmarks/trial_loop.py [--realtime-s 30]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -46,12 +47,20 @@ class Timed:
 
 
 def ng_trial(
-    scene: Scene, env: ngsc.Environment, parts: dict[str, float] | None = None
+    scene: Scene,
+    env: ngsc.Environment,
+    parts: dict[str, float] | None = None,
+    n_samples: int | None = None,
 ) -> tuple[float, int, np.ndarray]:
     """(seconds, steps, gripper path) of one NG trial; ``parts`` gets the controller's share."""
     rec = TrialRecorder(None, 1)
     scene.set_environment(env)
-    controller = ngsc.make_controller("NG")
+    params = ngsc.ControllerParams()
+    if n_samples is not None:
+        params = dataclasses.replace(
+            params, fisher=dataclasses.replace(params.fisher, n_samples=n_samples)
+        )
+    controller = ngsc.make_controller("NG", params)
     if parts is not None:
         step = controller.step = Timed(controller.step)  # type: ignore[method-assign]
         network = controller.policy.actions = Timed(controller.policy.actions)  # type: ignore[method-assign]
@@ -97,13 +106,19 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--realtime-s", type=float, default=30.0)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument(
+        "--n-samples",
+        type=int,
+        default=None,
+        help="NG's LWR sample count N per goal (default: the protocol default, 48)",
+    )
     args = ap.parse_args()
     env = ngsc.STUDY_ENVIRONMENTS["E1"]
     with Scene(SceneConfig(gui=False)) as scene:
         ratios, trial_ms, bare_ms, ctrl_ms, net_ms = [], [], [], [], []
         for _ in range(args.repeats):
             parts: dict[str, float] = {}
-            dt, n, path = ng_trial(scene, env, parts)
+            dt, n, path = ng_trial(scene, env, parts, args.n_samples)
             db = bare_ik(scene, path)
             trial_ms.append(dt / n * 1e3)
             bare_ms.append(db / n * 1e3)
