@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 
 import ngsc
+from ngsc.network import load_policy
+from ngsc.policy import RobotPolicy
 from study import storage
 from study.devices import DeviceAction, GoalSeeker, ScriptedDevice
 from study.runner import TrialRecorder
@@ -51,6 +53,7 @@ def ng_trial(
     env: ngsc.Environment,
     parts: dict[str, float] | None = None,
     n_samples: int | None = None,
+    policy: RobotPolicy | None = None,
 ) -> tuple[float, int, np.ndarray]:
     """(seconds, steps, gripper path) of one NG trial; ``parts`` gets the controller's share."""
     rec = TrialRecorder(None, 1)
@@ -60,7 +63,7 @@ def ng_trial(
         params = dataclasses.replace(
             params, fisher=dataclasses.replace(params.fisher, n_samples=n_samples)
         )
-    controller = ngsc.make_controller("NG", params)
+    controller = ngsc.make_controller("NG", params, policy)
     if parts is not None:
         step = controller.step = Timed(controller.step)  # type: ignore[method-assign]
         network = controller.policy.actions = Timed(controller.policy.actions)  # type: ignore[method-assign]
@@ -112,13 +115,15 @@ def main() -> None:
         default=None,
         help="NG's LWR sample count N per goal (default: the protocol default, 48)",
     )
+    ap.add_argument("--weights", default=None, help="a policy weights file (default: shipped)")
     args = ap.parse_args()
     env = ngsc.STUDY_ENVIRONMENTS["E1"]
+    policy = load_policy(args.weights) if args.weights else None
     with Scene(SceneConfig(gui=False)) as scene:
         ratios, trial_ms, bare_ms, ctrl_ms, net_ms = [], [], [], [], []
         for _ in range(args.repeats):
             parts: dict[str, float] = {}
-            dt, n, path = ng_trial(scene, env, parts, args.n_samples)
+            dt, n, path = ng_trial(scene, env, parts, args.n_samples, policy)
             db = bare_ik(scene, path)
             trial_ms.append(dt / n * 1e3)
             bare_ms.append(db / n * 1e3)
