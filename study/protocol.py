@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import re
 import tomllib
@@ -105,6 +106,42 @@ class Practice(_Strict):
     @classmethod
     def _unique_environments(cls, environments: list[str]) -> list[str]:
         return _unique(environments, "practice environment")
+
+
+class Task(_Strict):
+    """The task's rules (metres, radians); a missing ``[task]`` table takes these defaults.
+
+    A trigger within ``grasp_radius_m`` of an object's centre grasps it, a
+    release of the red object within ``place_radius_m`` of the place's centre
+    succeeds (`study.trial_loop`). The paper attaches the object "when
+    grasping is initiated" and states no alignment rule, so by default the
+    gripper's yaw is not checked; ``grasp_yaw_tolerance_rad`` requires it to
+    be within that angle of the approach direction (either finger pair).
+    """
+
+    grasp_radius_m: Annotated[float, Field(gt=0, le=0.1)] = 0.02
+    place_radius_m: Annotated[float, Field(gt=0, le=0.1)] = 0.02
+    grasp_yaw_tolerance_rad: Annotated[float, Field(gt=0, le=math.pi / 2)] | None = None
+
+
+class Display(_Strict):
+    """The participant's fixed camera; a missing ``[display]`` table takes these defaults.
+
+    What participants see is part of the study, so it is in the protocol and
+    its hash. Angles in degrees as PyBullet takes them (``yaw_deg`` -90 looks
+    along +x, from behind the robot; ``pitch_deg`` below 0 looks down);
+    ``target_world_m`` in the world frame (the robot's base at the origin, x
+    ahead, z up; `study.scene.TableFrame`).
+    """
+
+    camera_distance_m: Annotated[float, Field(gt=0, le=5)] = 0.9
+    camera_yaw_deg: Annotated[float, Field(ge=-360, le=360)] = -90.0
+    camera_pitch_deg: Annotated[float, Field(ge=-89.9, le=-1)] = -68.0
+    camera_target_world_m: Annotated[list[float], Field(min_length=3, max_length=3)] = [
+        0.6,
+        0.0,
+        0.0,
+    ]
 
 
 class CylinderSpec(_Strict):
@@ -280,6 +317,8 @@ class Protocol(_Strict):
     practice: Practice
     joystick: Joystick
     controllers: Controllers
+    task: Task = Field(default_factory=Task)
+    display: Display = Field(default_factory=Display)
     #: environments defined in the file, beside `ngsc.STUDY_ENVIRONMENTS`
     environments: list[EnvironmentSpec] = []
     #: the simulated participants' population (dry-runs only)

@@ -41,7 +41,7 @@ import ngsc
 from ngsc.geometry import Environment
 from study import storage
 from study.errors import RunnerNotInstalledError, StorageError, TrialAborted
-from study.protocol import Joystick
+from study.protocol import Display, Joystick, Task
 
 Outcome = Literal["success", "timeout"]
 
@@ -72,6 +72,10 @@ class TrialSpec:
     timeout_s: float
     joystick: Joystick
     protocol_hash: str
+    #: grasp and place rules
+    task: Task = field(default_factory=Task)
+    #: the participant's camera
+    display: Display = field(default_factory=Display)
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,7 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from types import ModuleType
@@ -450,6 +451,11 @@ class Scene:
         return index
 
     # -- what the participant sees (GUI only; no-ops headless)
+
+    def set_camera(self, camera: CameraConfig) -> None:
+        """Use ``camera`` from now on (and move the view there, in a window)."""
+        self.config = dataclasses.replace(self.config, camera=camera)
+        self.reset_camera()
 
     def reset_camera(self) -> None:
         """Put the view back where it belongs (the participant cannot move it for long)."""

@@ -215,6 +215,8 @@ def _spec(trial: Trial, code: str, length: int, pf: ProtocolFile) -> TrialSpec:
         timeout_s=p.timing.trial_timeout_s,
         joystick=p.joystick,
         protocol_hash=pf.hash,
+        task=p.task,
+        display=p.display,
     )
 
 

@@ -44,7 +44,7 @@ from study.devices import (
 )
 from study.errors import Error, TrialAborted
 from study.runner import TrialOutcome, TrialRecorder, TrialSpec
-from study.scene import Scene, SceneConfig, WindowClosedError
+from study.scene import CameraConfig, Scene, SceneConfig, WindowClosedError
 from study.trial_loop import MESSAGE_ABORT_HINT, KeyBuffer, LoopConfig, Pacer, run_trial
 
 DeviceKind = Literal["joystick", "keyboard", "scripted"]
@@ -130,6 +130,7 @@ class PyBulletRunner:
     script_factory: Callable[[TrialSpec], Script] | None = None
     #: show the start screen and wait for the trigger before each trial (people only)
     start_screen: bool = True
+    #: overrides the protocol's ``task.grasp_yaw_tolerance_rad`` when set
     grasp_yaw_tolerance_rad: float | None = None
     scene_config: SceneConfig | None = None
     #: the scripted device's unplugged readings (fault tests)
@@ -187,6 +188,19 @@ class PyBulletRunner:
         )
         recorder.event("note", 0.0, f"robot policy: {policy_name}; input: {device.describe()}")
         scene.set_environment(spec.environment)
+        d = spec.display
+        scene.set_camera(
+            CameraConfig(
+                distance_m=d.camera_distance_m,
+                yaw_deg=d.camera_yaw_deg,
+                pitch_deg=d.camera_pitch_deg,
+                target_world_m=(
+                    d.camera_target_world_m[0],
+                    d.camera_target_world_m[1],
+                    d.camera_target_world_m[2],
+                ),
+            )
+        )
         caption = trial_caption(spec, _position(spec, recorder))
         scene.show_text("caption", f"{caption}    {spec.method_label}", line=0)
         if device.realtime and self.start_screen:
@@ -195,8 +209,16 @@ class PyBulletRunner:
             rate_hz=spec.control_rate_hz,
             timeout_s=spec.timeout_s,
             realtime=device.realtime,
-            rule=SuccessRule(timeout_s=spec.timeout_s),
-            grasp_yaw_tolerance_rad=self.grasp_yaw_tolerance_rad,
+            rule=SuccessRule(
+                grasp_radius_m=spec.task.grasp_radius_m,
+                place_radius_m=spec.task.place_radius_m,
+                timeout_s=spec.timeout_s,
+            ),
+            grasp_yaw_tolerance_rad=(
+                self.grasp_yaw_tolerance_rad
+                if self.grasp_yaw_tolerance_rad is not None
+                else spec.task.grasp_yaw_tolerance_rad
+            ),
         )
         outcome = run_trial(
             scene, device, controller, spec.environment, recorder, config, keys=self.keys

@@ -12,7 +12,8 @@ Rules of a trial (`run_trial`):
   follows it by IK and the pose it reached (forward kinematics) is what
   the controller sees next and what is logged.
 - **Grasp.** A trigger pull with the gripper centre within
-  ``rule.grasp_radius_m`` (2 cm) of an object's centre attaches the nearest
+  ``rule.grasp_radius_m`` (2 cm by default; `study run` takes it from the
+  protocol's ``[task]`` table) of an object's centre attaches the nearest
   one, right or wrong (event ``grasp``, the detail says which); with
   nothing in reach it is only noted. Yaw alignment is not required unless
   ``grasp_yaw_tolerance_rad`` is set (then the gripper's yaw must be within

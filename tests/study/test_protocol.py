@@ -43,6 +43,40 @@ def test_missing_controller_tables_take_ngsc_defaults(paper_text, write_protocol
     assert pf.protocol.controllers.params().fisher == ngsc.FisherParams()
 
 
+def test_task_and_display_defaults_are_the_scene_and_trial_defaults(
+    paper, paper_text, write_protocol
+) -> None:
+    from ngsc.rollout import SuccessRule
+    from study.protocol import Display, Task
+    from study.scene import CameraConfig
+
+    rule, cam = SuccessRule(), CameraConfig()
+    assert (Task().grasp_radius_m, Task().place_radius_m) == (
+        rule.grasp_radius_m,
+        rule.place_radius_m,
+    )
+    assert Task().grasp_yaw_tolerance_rad is None
+    d = Display()
+    assert (d.camera_distance_m, d.camera_yaw_deg, d.camera_pitch_deg) == (
+        cam.distance_m,
+        cam.yaw_deg,
+        cam.pitch_deg,
+    )
+    assert tuple(d.camera_target_world_m) == cam.target_world_m
+    # the paper's file writes the defaults out; without the tables they are the same
+    assert paper.protocol.task == Task() and paper.protocol.display == Display()
+    start, end = paper_text.index("[task]"), paper_text.index("[practice]")
+    text = paper_text[:start] + paper_text[end:]
+    start, end = text.index("[display]"), text.index("[controllers]")
+    bare = load_protocol(write_protocol(text[:start] + text[end:]))
+    assert bare.hash == paper.hash
+    # and they are hashed: what participants see and the grasp rule are part of the study
+    wider = mutate(paper_text, "grasp_radius_m = 0.02", "grasp_radius_m = 0.03")
+    assert load_protocol(write_protocol(wider, "w.toml")).hash != paper.hash
+    closer = mutate(paper_text, "camera_distance_m = 0.9", "camera_distance_m = 0.7")
+    assert load_protocol(write_protocol(closer, "c.toml")).hash != paper.hash
+
+
 # (description, old text, new text, what the one-line error must name)
 BAD_FILES = [
     ("missing field", "participants = 16\n", "", "design.participants: required field"),
@@ -71,6 +105,26 @@ BAD_FILES = [
     ("negative seed", "seed = 2020", "seed = -1", "seed"),
     ("inline overlap", "x_m = 0.36, y_m = 0.34", "x_m = 0.29, y_m = 0.21", "environments[0]"),
     ("misspelled section", "[practice]", "[practise]", "practice: required field is missing"),
+    ("zero grasp radius", "grasp_radius_m = 0.02", "grasp_radius_m = 0.0", "task.grasp_radius_m"),
+    ("huge place radius", "place_radius_m = 0.02", "place_radius_m = 2.0", "task.place_radius_m"),
+    (
+        "yaw tolerance too wide",
+        "place_radius_m = 0.02",
+        "place_radius_m = 0.02\ngrasp_yaw_tolerance_rad = 3.0",
+        "task.grasp_yaw_tolerance_rad",
+    ),
+    (
+        "camera looking up",
+        "camera_pitch_deg = -68.0",
+        "camera_pitch_deg = 30.0",
+        "display.camera_pitch_deg",
+    ),
+    (
+        "camera target of 2 numbers",
+        "camera_target_world_m = [0.6, 0.0, 0.0]",
+        "camera_target_world_m = [0.6, 0.0]",
+        "display.camera_target_world_m",
+    ),
 ]
 
 

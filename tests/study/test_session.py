@@ -240,3 +240,25 @@ def test_own_pid_is_not_taken_for_alive(study_db) -> None:
 def _hash(db):
     with sqlite3.connect(db) as conn:
         return conn.execute("SELECT protocol_hash FROM studies").fetchone()[0]
+
+
+def test_the_protocol_task_and_display_reach_the_runner(tmp_path, paper_text) -> None:
+    from study.protocol import load_protocol
+    from study.session import init_study
+
+    text = mutate(paper_text, "grasp_radius_m = 0.02", "grasp_radius_m = 0.03")
+    text = mutate(text, "camera_distance_m = 0.9", "camera_distance_m = 0.75")
+    protocol = tmp_path / "p.toml"
+    protocol.write_text(text, encoding="utf-8")
+    db = tmp_path / "study.db"
+    init_study(db, load_protocol(protocol))
+    specs = []
+
+    class Recording(ScriptedRunner):
+        def run(self, spec, recorder):
+            specs.append(spec)
+            return super().run(spec, recorder)
+
+    run_participant(db, "P01", Recording(), max_trials=1)
+    assert specs[0].task.grasp_radius_m == 0.03
+    assert specs[0].display.camera_distance_m == 0.75

@@ -257,3 +257,66 @@ def test_caption_never_shows_the_method() -> None:
     spec = _spec("NG", ENVS[0])
     text = trial_caption(spec, (1, 48))
     assert text == "Trial 1 of 48" and "NG" not in text + spec.method_label
+
+
+def test_the_runner_takes_the_task_rule_and_camera_from_the_protocol(
+    scene: Scene, monkeypatch
+) -> None:
+    import dataclasses
+
+    import study.teleop as teleop
+    from study.protocol import Display, Task
+    from study.runner import TrialOutcome
+
+    seen: dict = {}
+
+    def fake_run_trial(scene_, device, controller, env, recorder, config, keys=None):
+        seen["config"] = config
+        seen["camera"] = scene_.config.camera
+        return TrialOutcome("timeout", None)
+
+    monkeypatch.setattr(teleop, "run_trial", fake_run_trial)
+    task = Task(grasp_radius_m=0.015, place_radius_m=0.025, grasp_yaw_tolerance_rad=0.4)
+    display = Display(
+        camera_distance_m=0.7,
+        camera_yaw_deg=-80.0,
+        camera_pitch_deg=-75.0,
+        camera_target_world_m=[0.5, 0.1, 0.05],
+    )
+    spec = dataclasses.replace(
+        _spec("DC", ngsc.STUDY_ENVIRONMENTS["E2"]), task=task, display=display
+    )
+    runner = PyBulletRunner(device_kind="scripted", gui=False)
+    runner.scene = scene
+    runner.run(spec, MemoryRecorder())
+    config = seen["config"]
+    assert (config.rule.grasp_radius_m, config.rule.place_radius_m) == (0.015, 0.025)
+    assert config.grasp_yaw_tolerance_rad == 0.4
+    cam = seen["camera"]
+    assert (cam.distance_m, cam.yaw_deg, cam.pitch_deg) == (0.7, -80.0, -75.0)
+    assert cam.target_world_m == (0.5, 0.1, 0.05)
+    # the runner's own tolerance, when given, overrides the protocol's
+    runner.grasp_yaw_tolerance_rad = 0.2
+    runner.run(spec, MemoryRecorder())
+    assert seen["config"].grasp_yaw_tolerance_rad == 0.2
+
+
+def test_a_grasp_radius_from_the_protocol_refuses_a_trigger_outside_it(scene: Scene) -> None:
+    import dataclasses
+
+    from study.protocol import Task
+
+    spec = dataclasses.replace(
+        _spec("DC", ngsc.STUDY_ENVIRONMENTS["E1"]),
+        task=Task(grasp_radius_m=0.001),
+        timeout_s=8.0,
+    )
+    runner = PyBulletRunner(device_kind="scripted", gui=False)
+    runner.scene = scene
+    rec = MemoryRecorder()
+    outcome = runner.run(spec, rec)
+    # the scripted device pulls the trigger within 8 mm of the object: outside 1 mm
+    notes = [e["detail"] for e in rec.events if e["kind"] == "note"]
+    assert any("no object within 0.1 cm" in n for n in notes), notes
+    assert not any(e["kind"] == "grasp" for e in rec.events)
+    assert outcome.outcome == "timeout"
