@@ -13,10 +13,14 @@ Tables and columns used (the schema of ``study/storage.py``):
   ``user_vx``, ``user_vy``, ``cmd_vx``, ``cmd_vy``, ``obstacle_distance_m``
 - ``environments``: ``study_id``, ``name``, ``spec`` (JSON text)
 
-Extra columns are ignored. Only the samples of completed, non-practice
-trials are read, and only the columns above, in chunks (with a progress bar
-on request), so a full 16 x 48 study (~350,000 samples) loads in about a
-second from SQLite.
+Read when present, for the report's provenance: ``trials.runner``,
+``trials.protocol_hash``, ``participants.simulated``,
+``participants.protocol_hash``, and the ``protocols`` table (``hash``,
+``name``, ``version``, ``source_path``). Extra columns are ignored.
+
+Only the samples of completed, non-practice trials are read, and only the
+columns above, in chunks (with a progress bar on request), so a full 16 x 48
+study (~350,000 samples) loads in about a second from SQLite.
 
 Example::
 
@@ -29,7 +33,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -39,7 +43,8 @@ import sqlalchemy as sa
 from analysis.errors import SchemaError
 
 PARTICIPANT_COLUMNS: tuple[str, ...] = ("id", "code", "study_id")
-PARTICIPANT_OPTIONAL_COLUMNS: tuple[str, ...] = ("simulated",)
+PARTICIPANT_OPTIONAL_COLUMNS: tuple[str, ...] = ("simulated", "protocol_hash")
+PROTOCOL_COLUMNS: tuple[str, ...] = ("hash", "name", "version", "source_path")
 TRIAL_COLUMNS: tuple[str, ...] = (
     "id",
     "participant_id",
@@ -63,6 +68,7 @@ TRIAL_OPTIONAL_COLUMNS: tuple[str, ...] = (
     "started_at",
     "n_samples",
     "runner",
+    "protocol_hash",
 )
 SAMPLE_COLUMNS: tuple[str, ...] = (
     "trial_id",
@@ -102,6 +108,8 @@ class StudyData:
     environments: pd.DataFrame
     source: str
     schema_version: str | None = None
+    #: the protocols the study recorded (hash, name, version, source_path); empty if none
+    protocols: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=PROTOCOL_COLUMNS))
 
 
 def make_engine(db: str | sa.Engine) -> sa.Engine:
@@ -164,6 +172,13 @@ def load_study(
         environments = pd.read_sql(
             sa.select(*[environments_t.c[c] for c in ENVIRONMENT_COLUMNS]), conn
         )
+        protocols = pd.DataFrame(columns=PROTOCOL_COLUMNS)
+        if "protocols" in meta.tables:
+            protocols_t = meta.tables["protocols"]
+            if all(c in protocols_t.c for c in PROTOCOL_COLUMNS):
+                protocols = pd.read_sql(
+                    sa.select(*[protocols_t.c[c] for c in PROTOCOL_COLUMNS]), conn
+                )
         n_samples = conn.execute(
             sa.select(sa.func.count())
             .select_from(samples_t.join(trials_t, samples_t.c.trial_id == trials_t.c.id))
@@ -210,10 +225,11 @@ def load_study(
         environments=environments,
         source=engine.url.render_as_string(hide_password=True),
         schema_version=schema_version,
+        protocols=protocols,
     )
 
 
-_TABLES = frozenset({"meta", "participants", "trials", "samples", "environments"})
+_TABLES = frozenset({"meta", "participants", "trials", "samples", "environments", "protocols"})
 
 
 def _read_samples(

@@ -253,6 +253,23 @@ def _integrity_notes(study: StudyData, metrics: pd.DataFrame) -> list[str]:
                 f"{int(bad.sum())} completed trial(s) have a different number of samples in "
                 f"'samples' than trials.n_samples says (first ids: {ids})"
             )
+    p = study.participants
+    if "simulated" in p:
+        simulated = p["simulated"].fillna(False).astype(bool)
+        if simulated.any() and not simulated.all():
+            codes = ", ".join(sorted(p.loc[simulated, "code"]))
+            notes.append(
+                f"the database mixes {int(simulated.sum())} simulated participant(s) with "
+                f"{_people(int((~simulated).sum()))} ({codes} simulated); they are analysed "
+                "together unless excluded"
+            )
+    if "protocol_hash" in t:
+        hashes = t.loc[metrics["trial_id"], "protocol_hash"].dropna().unique()
+        if len(hashes) > 1:
+            notes.append(
+                f"the analysed trials ran under {len(hashes)} different protocols "
+                f"({', '.join(h[:12] for h in sorted(hashes))}); see Provenance"
+            )
     if "runner" in t:
         scripted = t.loc[metrics["trial_id"], "runner"].eq("scripted")
         if scripted.any():
@@ -261,6 +278,56 @@ def _integrity_notes(study: StudyData, metrics: pd.DataFrame) -> list[str]:
                 "(synthetic test data, not participants)"
             )
     return notes
+
+
+def _provenance(study: StudyData, metrics: pd.DataFrame) -> list[str]:
+    """Report lines: where the analysed data came from (protocol, people or simulated, software)."""
+    lines = ["## Provenance", ""]
+    p = study.participants
+    if "simulated" in p:
+        simulated = int(p["simulated"].fillna(False).astype(bool).sum())
+        people = len(p) - simulated
+        lines.append(f"- Participants: {_people(people)}, {simulated} simulated (`study dry-run`).")
+        if simulated and not people:
+            lines.append(
+                "- **Every participant is simulated: these numbers describe the simulated "
+                "participant model, not people.**"
+            )
+    t = study.trials.set_index("trial_id")
+    analysed = t.loc[metrics["trial_id"]]
+    if "runner" in analysed:
+        runners = analysed["runner"].fillna("unknown").value_counts().sort_index()
+        lines.append(
+            "- Runners of the analysed trials: "
+            + ", ".join(f"{name} ({n})" for name, n in runners.items())
+            + "."
+        )
+    if "protocol_hash" in analysed:
+        known = study.protocols.set_index("hash") if len(study.protocols) else None
+        used = analysed["protocol_hash"].fillna("unknown").value_counts().sort_index()
+        for digest, n in used.items():
+            if known is not None and digest in known.index:
+                row = known.loc[digest]
+                what = f"{row['name']} {row['version']} (`{row['source_path']}`)"
+            else:
+                what = "not recorded"
+            lines.append(f"- Protocol of {n} analysed trial(s): {what}, SHA-256 `{digest}`.")
+    lines.append(f"- Analysis: ngsc-study {_software_version()}.")
+    lines.append("")
+    return lines
+
+
+def _people(n: int) -> str:
+    return f"{n} {'person' if n == 1 else 'people'}"
+
+
+def _software_version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("ngsc-study")
+    except metadata.PackageNotFoundError:
+        return "(not installed as a package)"
 
 
 def _levels(methods: pd.Series) -> list[str]:
@@ -474,6 +541,7 @@ def _report_text(
         "",
         f"Database: `{study.source}`. Participants: {n_part}. Methods: {', '.join(levels)}.",
         "",
+        *_provenance(study, metrics),
         "## Data",
         "",
         f"- Trial rows: {len(t)} ({int(t['practice'].fillna(False).sum())} practice, "

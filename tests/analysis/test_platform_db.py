@@ -46,3 +46,33 @@ def test_analysis_of_a_platform_database(tmp_path: Path) -> None:
     assert any("the ANOVA is undefined" in str(w.message) for w in caught)
     anova = res.stats["duration_s"].anova.iloc[0]
     assert (anova["df1"], anova["df2"]) == (3, 6)
+
+
+def test_the_report_says_where_the_data_came_from(tmp_path: Path) -> None:
+    """Provenance: protocol and hash, people or simulated, runners; mixed data is a warning."""
+    import sqlite3
+
+    db = tmp_path / "study.db"
+    pf = protocol.load_protocol(PROTOCOL)
+    session.init_study(db, pf, simulated=True)
+    runner = runners.load_runner("scripted")
+    session.run_participant(db, "S01", runner)
+    others = [Exclusion("participant", f"S{i:02d}", "not run yet") for i in range(2, 17)]
+    with pytest.warns(AnalysisWarning):
+        res = analyze(f"sqlite:///{db}", tmp_path / "r1", exclusions=others, figures=False)
+    text = res.report_path.read_text()
+    section = text[text.index("## Provenance") : text.index("## Data")]
+    assert "0 people, 16 simulated" in section
+    assert "Every participant is simulated" in section
+    assert "scripted (48)" in section
+    assert f"ngsc_2020 {pf.protocol.version}" in section and pf.hash in section
+    assert "mixes" not in text
+
+    # one participant marked as a person: the mix is a visible warning, not a footnote
+    with sqlite3.connect(db) as conn:
+        conn.execute("UPDATE participants SET simulated = 0 WHERE code = 'S02'")
+    with pytest.warns(AnalysisWarning) as caught:
+        res = analyze(f"sqlite:///{db}", tmp_path / "r2", exclusions=others, figures=False)
+    assert any("mixes 15 simulated participant(s) with 1 person" in str(w.message) for w in caught)
+    assert "1 person, 15 simulated" in res.report_path.read_text()
+    assert "Every participant is simulated" not in res.report_path.read_text()
