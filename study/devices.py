@@ -102,6 +102,8 @@ class InputDevice(ABC):
     name: ClassVar[str]
     #: paced in real time at the control rate (a person) or run as fast as possible
     realtime: ClassVar[bool] = True
+    #: what the participant does to grasp, release and start a trial (on screen)
+    start_prompt: ClassVar[str] = "Pull the trigger to start."
 
     @abstractmethod
     def connect(self) -> None: ...
@@ -310,6 +312,7 @@ class KeyboardDevice(InputDevice):
 
     name = "keyboard"
     realtime = True
+    start_prompt = "Press space to start."
 
     def __init__(self, mapping: Joystick, key_source: Callable[[], dict[int, int]]) -> None:
         self.mapping = mapping

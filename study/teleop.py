@@ -232,7 +232,7 @@ class PyBulletRunner:
     def _start_screen(self, scene: Scene, device: InputDevice, spec: TrialSpec) -> None:
         """Wait for the trigger; the participant rests here between trials."""
         pacer = Pacer(spec.control_rate_hz, 0.0)
-        scene.show_text("message", "Pull the trigger to start.", line=2)
+        scene.show_text("message", device.start_prompt, line=2)
         unplugged = False
         while True:
             pacer.wait()
@@ -247,7 +247,7 @@ class PyBulletRunner:
                 scene.show_text("hint", MESSAGE_ABORT_HINT, line=3, size=1.2)
             elif action.connected and unplugged:
                 unplugged = False
-                scene.show_text("message", "Pull the trigger to start.", line=2)
+                scene.show_text("message", device.start_prompt, line=2)
                 scene.show_text("hint", "")
             if action.abort:
                 raise TrialAborted("the experimenter aborted the trial at its start screen")

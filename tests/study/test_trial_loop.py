@@ -320,3 +320,33 @@ def test_a_grasp_radius_from_the_protocol_refuses_a_trigger_outside_it(scene: Sc
     assert any("no object within 0.1 cm" in n for n in notes), notes
     assert not any(e["kind"] == "grasp" for e in rec.events)
     assert outcome.outcome == "timeout"
+
+
+def test_the_start_screen_names_the_devices_own_trigger() -> None:
+    """A keyboard pilot is told to press space, a joystick user to pull the trigger."""
+    from study.devices import KEY_WAS_TRIGGERED, KeyboardDevice
+
+    class StubScene:
+        def __init__(self) -> None:
+            self.texts: list[str] = []
+
+        def show_text(self, slot: str, text: str, **kwargs) -> None:
+            self.texts.append(text)
+
+        def keyboard_events(self) -> dict[int, int]:
+            return {}
+
+        def reset_camera(self) -> None:
+            pass
+
+    readings = iter([{}, {ord(" "): KEY_WAS_TRIGGERED}])
+    device = KeyboardDevice(PAPER.protocol.joystick, lambda: next(readings))
+    stub = StubScene()
+    runner = PyBulletRunner(device_kind="keyboard", gui=False)
+    # returns at the space press
+    runner._start_screen(stub, device, _spec("DC", ngsc.STUDY_ENVIRONMENTS["E1"]))
+    assert "Press space to start." in stub.texts
+    assert "Pull the trigger to start." not in stub.texts
+    from study.devices import PygameJoystick
+
+    assert PygameJoystick.start_prompt == "Pull the trigger to start."
