@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 import tomli_w
-from sqlalchemy import func, select
+from sqlalchemy import func, inspect, select
 from sqlalchemy.orm import Session
 
 from study import storage
@@ -281,8 +281,16 @@ def _one_thread_per_worker() -> Iterator[None]:
 
 
 def _has_study(url: str) -> bool:
+    """Whether ``url`` holds a study already; False for a missing file or an empty database."""
     if url.startswith("sqlite:///") and not Path(url.removeprefix("sqlite:///")).exists():
         return False
+    engine = storage.make_engine(url)
+    try:
+        # an empty server database (PostgreSQL, created with createdb) is a new dry-run
+        if not inspect(engine).get_table_names():
+            return False
+    finally:
+        engine.dispose()
     engine = storage.open_engine(url)
     try:
         with Session(engine) as session:

@@ -60,8 +60,8 @@ which is the practice set.
     the same schedule_index with attempt + 1, so a finished study has every
     scheduled trial exactly once as ``completed``, the aborted attempts
     beside it. At most one row per (participant_id, schedule_index) is not
-    aborted (unique index). On SQLite a trigger refuses any update of a
-    completed or aborted row. Analyse ``status = 'completed' AND NOT practice``.
+    aborted (unique index). On SQLite and PostgreSQL a trigger refuses any
+    update of a completed or aborted row. Analyse ``status = 'completed' AND NOT practice``.
 ``samples``
     One row per control step of an attempt; PK (trial_id, step). step
     (0-based), t_s (since the attempt started), phase (``pick`` | ``place``),
@@ -346,6 +346,23 @@ BEGIN
 END
 """
 
+# The same guard on PostgreSQL (the multi-station option): a PL/pgSQL trigger function.
+_PG_FINAL_ROWS_TRIGGER = (
+    """
+CREATE OR REPLACE FUNCTION trials_final_rows_are_read_only() RETURNS trigger AS $$
+BEGIN
+    RAISE EXCEPTION 'completed and aborted trials are read-only';
+END
+$$ LANGUAGE plpgsql
+""",
+    """
+CREATE TRIGGER trials_final_rows_are_read_only
+BEFORE UPDATE ON trials
+FOR EACH ROW WHEN (OLD.status IN ('completed', 'aborted'))
+EXECUTE FUNCTION trials_final_rows_are_read_only()
+""",
+)
+
 _MODELS_TABLES = frozenset(Base.metadata.tables)
 
 
@@ -391,6 +408,9 @@ def create_schema(engine: Engine) -> None:
     with engine.begin() as conn:
         if engine.dialect.name == "sqlite":
             conn.exec_driver_sql(_FINAL_ROWS_TRIGGER)
+        elif engine.dialect.name == "postgresql":
+            for statement in _PG_FINAL_ROWS_TRIGGER:
+                conn.exec_driver_sql(statement)
         from study import __version__
 
         conn.execute(
