@@ -17,6 +17,7 @@ Example::
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 from typing import Annotated, NoReturn
@@ -180,6 +181,17 @@ def init(
     console.print(f"next: study run --participant {first} --db {db}", markup=False)
 
 
+def _window_size(text: str) -> tuple[int, int]:
+    """``WIDTHxHEIGHT`` as two integers of at least 64 (exit code 2 otherwise)."""
+    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if match is None or min(int(match[1]), int(match[2])) < 64:
+        raise typer.BadParameter(
+            f"must be WIDTHxHEIGHT in pixels, each at least 64 (e.g. 1280x720), got {text!r}",
+            param_hint="--window",
+        )
+    return int(match[1]), int(match[2])
+
+
 @app.command()
 def run(
     participant: Annotated[
@@ -214,6 +226,13 @@ def run(
             help="Input device: joystick (default) or keyboard (a pilot without a joystick).",
         ),
     ] = None,
+    window: Annotated[
+        str,
+        typer.Option(
+            metavar="WIDTHxHEIGHT",
+            help="Size of the participant's window in pixels; make it fit the station's screen.",
+        ),
+    ] = "1280x800",
     runner: Annotated[str, typer.Option(hidden=True, help="Trial runner (tests only).")] = (
         "pybullet"
     ),
@@ -232,7 +251,12 @@ def run(
     console = _console()
     try:
         validate_participant_code(participant)
-        options = {"device": device} if device is not None and runner == "pybullet" else {}
+        options: dict[str, object] = {}
+        if runner == "pybullet":
+            width, height = _window_size(window)
+            options["window_px"] = (width, height)
+            if device is not None:
+                options["device"] = device
         trial_runner = load_runner(runner, **options)
     except errors.Error as e:
         _fail(e)

@@ -133,6 +133,8 @@ class PyBulletRunner:
     #: overrides the protocol's ``task.grasp_yaw_tolerance_rad`` when set
     grasp_yaw_tolerance_rad: float | None = None
     scene_config: SceneConfig | None = None
+    #: the window's (width, height) in pixels when ``scene_config`` is not given
+    window_px: tuple[int, int] | None = None
     #: the scripted device's unplugged readings (fault tests)
     unplugged_steps: tuple[int, ...] = ()
     name: str = "pybullet"
@@ -146,7 +148,12 @@ class PyBulletRunner:
         # The policy's matrices are tiny: a BLAS thread pool only adds
         # hand-offs, and its idle threads spin for the core the loop needs.
         self._thread_limits = threadpool_limits(limits=1)
-        config = self.scene_config or SceneConfig(gui=self.gui)
+        config = self.scene_config
+        if config is None:
+            config = SceneConfig(gui=self.gui)
+            if self.window_px is not None:
+                width, height = self.window_px
+                config = SceneConfig(gui=self.gui, window_width_px=width, window_height_px=height)
         self.scene = Scene(config).connect()
 
     def _device(self, spec: TrialSpec) -> InputDevice:

@@ -9,6 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
+from study import errors
 from study import runner as runner_module
 from study.cli import app
 from study.runner import ScriptedRunner
@@ -282,3 +283,38 @@ def test_run_refuses_an_unknown_device(study_db) -> None:
     result = cli.invoke(app, ["run", "--participant", "P01", "--db", str(db), "--device", "wheel"])
     assert result.exit_code == 1
     assert "device must be one of joystick, keyboard, scripted, got 'wheel'" in result.stderr
+
+
+def test_run_window_size_reaches_the_runner_and_bad_sizes_are_refused(
+    study_db, monkeypatch
+) -> None:
+    db, _ = study_db
+    seen = {}
+
+    def fake_load_runner(name, **options):
+        seen.update(options, name=name)
+        raise errors.RunnerNotInstalledError("stop here")
+
+    monkeypatch.setattr(runner_module, "load_runner", fake_load_runner)
+    args = ["run", "--participant", "P01", "--db", str(db), "--device", "keyboard"]
+    result = cli.invoke(app, [*args, "--window", "1024x600"])
+    assert result.exit_code == 1 and "stop here" in result.stderr
+    assert seen == {"name": "pybullet", "window_px": (1024, 600), "device": "keyboard"}
+    for bad in ("1024", "10x600", "wide", "1024x-600"):
+        result = cli.invoke(app, [*args, "--window", bad])
+        assert result.exit_code == 2, (bad, result.output)
+        assert "--window" in result.output and "WIDTHxHEIGHT" in result.output
+        assert "Traceback" not in result.output
+
+
+def test_the_runner_opens_its_window_at_the_size_asked_for() -> None:
+    from study.teleop import make_runner
+
+    runner = make_runner(device="scripted", window_px=(800, 500))
+    runner.open()
+    try:
+        assert runner.scene is not None
+        config = runner.scene.config
+        assert (config.window_width_px, config.window_height_px) == (800, 500)
+    finally:
+        runner.close()
