@@ -65,6 +65,14 @@ def analyze_command(
             "--exclude-trial", help='Leave a trial out by id, with the reason: "123=reason".'
         ),
     ] = None,
+    exclude_not_run: Annotated[
+        bool,
+        typer.Option(
+            "--exclude-not-run",
+            help="Leave out participants with no completed trial yet (a pilot, a study in"
+            " progress); the report lists each with that reason.",
+        ),
+    ] = False,
     failures: Annotated[
         str,
         typer.Option(
@@ -88,6 +96,8 @@ def analyze_command(
     """Write Table I, the ANOVA and post-hoc tables, the figures and report.md.
 
     Example: study analyze --db study.db --out report/ --by-set
+
+    A pilot or a study in progress: study analyze --db study.db --exclude-not-run
     """
     # Imported here: pandas, statsmodels, pingouin and matplotlib take seconds
     # to import, which every other `study` command would otherwise pay.
@@ -105,6 +115,7 @@ def analyze_command(
                 by_set=by_set,
                 by_environment=by_environment,
                 exclusions=exclusions,
+                exclude_not_run=exclude_not_run,
                 failures=failures,  # type: ignore[arg-type]
                 missing=missing,  # type: ignore[arg-type]
                 progress=progress,

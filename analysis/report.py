@@ -102,6 +102,7 @@ def analyze(
     by_set: bool = False,
     by_environment: bool = False,
     exclusions: Sequence[Exclusion] = (),
+    exclude_not_run: bool = False,
     failures: FailurePolicy = "exclude",
     missing: MissingPolicy = "mixedlm",
     progress: bool = False,
@@ -114,7 +115,9 @@ def analyze(
     ``friedman.csv``, ``trial_metrics.csv``, ``cell_means.csv``, the four
     ``boxplot_*.png``, ``trajectories_<env>.png`` per environment, optional
     ``by_set/`` and ``by_environment/`` breakdowns, and ``report.md`` linking
-    exactly these files (``figures=False`` skips the PNGs). Warnings (missing
+    exactly these files (``figures=False`` skips the PNGs). ``exclude_not_run``
+    leaves out the participants with no completed trial yet (a pilot, a study
+    in progress), each listed as an exclusion with that reason. Warnings (missing
     cells, exclusions, data checks) go to ``echo`` (e.g. ``typer.echo``), to
     :mod:`warnings`, and into report.md.
     """
@@ -134,6 +137,17 @@ def analyze(
     subjects = sorted(study.participants["code"].astype(str))
 
     notes: list[str] = []
+    if exclude_not_run:
+        named = {e.target for e in exclusions if e.kind == "participant"}
+        ran = set(metrics["participant"].astype(str))
+        exclusions = [
+            *exclusions,
+            *(
+                Exclusion("participant", code, "no completed trial yet (--exclude-not-run)")
+                for code in subjects
+                if code not in ran and code not in named
+            ),
+        ]
     metrics, subjects = _apply_exclusions(metrics, subjects, study, exclusions)
     metrics["used"] = metrics["excluded_reason"].isna()
     if failures == "exclude":

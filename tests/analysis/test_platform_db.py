@@ -47,6 +47,22 @@ def test_analysis_of_a_platform_database(tmp_path: Path) -> None:
     anova = res.stats["duration_s"].anova.iloc[0]
     assert (anova["df1"], anova["df2"]) == (3, 6)
 
+    # the same in one flag: participants with no completed trial are left out, listed
+    with pytest.warns(AnalysisWarning) as caught:
+        res = analyze(f"sqlite:///{db}", tmp_path / "r3", exclude_not_run=True, figures=False)
+    assert not any("missing participant x method" in str(w.message) for w in caught)
+    anova = res.stats["duration_s"].anova.iloc[0]
+    assert (anova["df1"], anova["df2"]) == (3, 6)
+    text = res.report_path.read_text()
+    for i in range(4, 17):
+        assert f"participant S{i:02d}: no completed trial yet (--exclude-not-run)" in text
+    # a participant part of the way through is not "not run": its empty cells still warn
+    session.run_participant(db, "S04", runner, max_trials=8)
+    with pytest.warns(AnalysisWarning) as caught:
+        res = analyze(f"sqlite:///{db}", tmp_path / "r4", exclude_not_run=True, figures=False)
+    assert any("S04" in str(w.message) and "missing" in str(w.message) for w in caught)
+    assert "participant S04: no completed trial yet" not in res.report_path.read_text()
+
 
 def test_the_report_says_where_the_data_came_from(tmp_path: Path) -> None:
     """Provenance: protocol and hash, people or simulated, runners; mixed data is a warning."""

@@ -145,6 +145,17 @@ def test_participant_without_trials_is_not_dropped_silently(
         )
     assert "participant P99: withdrew" in res.report_path.read_text()
     assert "P99" not in set(res.cell_means["participant"])
+    # ... and so does --exclude-not-run, which names the reason itself
+    out = tmp_path / "r3"
+    cli = CliRunner().invoke(
+        _study_app(),
+        ["analyze", "--db", db.removeprefix("sqlite:///"), "--out", str(out), "--no-progress",
+         "--no-figures", "--exclude-not-run"],
+    )  # fmt: skip
+    assert cli.exit_code == 0, cli.output
+    assert "P99 (no data)" not in cli.output
+    text = (out / "report.md").read_text()
+    assert "participant P99: no completed trial yet (--exclude-not-run)" in text
 
 
 def test_exclusions_are_recorded_with_reason(small_db: str, tmp_path: Path) -> None:
