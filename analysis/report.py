@@ -268,8 +268,8 @@ def _integrity_notes(study: StudyData, metrics: pd.DataFrame) -> list[str]:
                 f"'samples' than trials.n_samples says (first ids: {ids})"
             )
     p = study.participants
-    if "simulated" in p:
-        simulated = p["simulated"].fillna(False).astype(bool)
+    simulated = _simulated(study)
+    if simulated is not None:
         if simulated.any() and not simulated.all():
             codes = ", ".join(sorted(p.loc[simulated, "code"]))
             notes.append(
@@ -297,10 +297,10 @@ def _integrity_notes(study: StudyData, metrics: pd.DataFrame) -> list[str]:
 def _provenance(study: StudyData, metrics: pd.DataFrame) -> list[str]:
     """Report lines: where the analysed data came from (protocol, people or simulated, software)."""
     lines = ["## Provenance", ""]
-    p = study.participants
-    if "simulated" in p:
-        simulated = int(p["simulated"].fillna(False).astype(bool).sum())
-        people = len(p) - simulated
+    mask = _simulated(study)
+    if mask is not None:
+        simulated = int(mask.sum())
+        people = len(mask) - simulated
         lines.append(f"- Participants: {_people(people)}, {simulated} simulated (`study dry-run`).")
         if simulated and not people:
             lines.append(
@@ -329,6 +329,12 @@ def _provenance(study: StudyData, metrics: pd.DataFrame) -> list[str]:
     lines.append(f"- Analysis: ngsc-study {_software_version()}.")
     lines.append("")
     return lines
+
+
+def _simulated(study: StudyData) -> pd.Series | None:
+    """Per participant, whether it is simulated; None if the database does not say."""
+    p = study.participants
+    return p["simulated"].fillna(False).astype(bool) if "simulated" in p else None
 
 
 def _people(n: int) -> str:

@@ -59,6 +59,17 @@ class Workspace:
             & (p[..., 1] <= self.y_max_m - margin_m)
         )
 
+    def clip_xy(self, x_m: float, y_m: float) -> tuple[float, float]:
+        """One point moved onto the workspace, on Python floats (`clip` for arrays).
+
+        The trial loop clips one point per control step, where numpy's
+        per-call cost on a 2-vector exceeds the arithmetic.
+        """
+        return (
+            min(max(x_m, self.x_min_m), self.x_max_m),
+            min(max(y_m, self.y_min_m), self.y_max_m),
+        )
+
     def clip(self, points: ArrayLike) -> FloatArray:
         """Points moved onto the workspace where they lie outside it."""
         p = np.array(points, dtype=float)

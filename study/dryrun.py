@@ -289,10 +289,7 @@ def _has_study(url: str) -> bool:
         # an empty server database (PostgreSQL, created with createdb) is a new dry-run
         if not inspect(engine).get_table_names():
             return False
-    finally:
-        engine.dispose()
-    engine = storage.open_engine(url)
-    try:
+        storage.check_schema(engine)
         with Session(engine) as session:
             return session.scalar(select(func.count()).select_from(storage.Study)) > 0
     finally:

@@ -22,6 +22,7 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from collections.abc import Callable
@@ -153,7 +154,7 @@ class PyBulletRunner:
             config = SceneConfig(gui=self.gui)
             if self.window_px is not None:
                 width, height = self.window_px
-                config = SceneConfig(gui=self.gui, window_width_px=width, window_height_px=height)
+                config = dataclasses.replace(config, window_width_px=width, window_height_px=height)
         self.scene = Scene(config).connect()
 
     def _device(self, spec: TrialSpec) -> InputDevice:

@@ -242,12 +242,10 @@ def run_trial(
             goals = env.place.center[None, :]
         ctx = StepContext(goals, env.obstacle, st.phase_start)
         out = controller.step(st.pose, command, ctx)
-        ws = config.workspace
-        # On two floats: np.clip on a 2-vector costs more than the rest of this block.
-        x = float(st.cmd_pose[0] + out.command[0] * dt)
-        y = float(st.cmd_pose[1] + out.command[1] * dt)
-        st.cmd_pose[0] = min(max(x, ws.x_min_m), ws.x_max_m)
-        st.cmd_pose[1] = min(max(y, ws.y_min_m), ws.y_max_m)
+        st.cmd_pose[:2] = config.workspace.clip_xy(
+            float(st.cmd_pose[0] + out.command[0] * dt),
+            float(st.cmd_pose[1] + out.command[1] * dt),
+        )
         st.cmd_pose[2] += out.command[2] * dt
         st.pose = scene.move_gripper(*st.cmd_pose)
         recorder.record_control(

@@ -142,3 +142,11 @@ def test_unreachable_object_is_refused():
             Pose(0.4, 0.4, 0.0),
             rules,
         )
+
+
+def test_clip_xy_agrees_with_clip() -> None:
+    from ngsc.geometry import TABLE_WORKSPACE as ws
+
+    rng = np.random.default_rng(0)
+    for x, y in rng.uniform(-0.3, 0.8, size=(200, 2)):
+        assert ws.clip_xy(float(x), float(y)) == tuple(ws.clip([x, y]).tolist())
