@@ -1,0 +1,141 @@
+"""Same samples, same speed: a 4 x 1 dry-run of this tree against an earlier commit.
+
+Run: python benchmarks/same_samples.py [--before REF] [--rounds 3] [--workers 2]
+
+``REF`` (default ``HEAD~1``) is checked out into a temporary git worktree;
+both trees run ``study dry-run --participants 4 --sets 1 --no-analysis``
+in fresh folders, alternately (before, after, before, after, ...) so that a
+change in the machine's load hits both alike. Each tree runs with its own
+package directory first on ``PYTHONPATH``, in this interpreter.
+
+For each run it prints:
+
+- the SHA-256 of every sample (every column but ``loop_period_s``, the
+  measured wall-clock period) in (participant, schedule index, attempt,
+  step) order, and of the trials' outcomes and events (the event times
+  are trial times of the scripted device: step / rate);
+- the CPU time of the run's processes (the CLI and its worker processes,
+  user + system, start-up and database writes included) over the control
+  steps stored: the per-step CPU.
+
+It exits 1 if any sample hash differs from the before tree's. The per-step
+ratio after / before is the median over rounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import resource
+import sqlite3
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+_CLI = "import sys; from study.cli import app; sys.argv[0] = 'study'; app()"
+
+
+def sample_hash(db: Path) -> tuple[str, str, int]:
+    """(samples' hash, trials' and events' hash, number of samples) of the dry-run in ``db``."""
+    with sqlite3.connect(db) as conn:
+        columns = [
+            r[1]
+            for r in conn.execute("PRAGMA table_info(samples)")
+            if r[1] not in ("trial_id", "loop_period_s")
+        ]
+        rows = conn.execute(
+            f"SELECT p.code, t.schedule_index, t.attempt, {', '.join('s.' + c for c in columns)}"
+            " FROM samples s JOIN trials t ON t.id = s.trial_id"
+            " JOIN participants p ON p.id = t.participant_id"
+            " ORDER BY p.code, t.schedule_index, t.attempt, s.step"
+        )
+        h = hashlib.sha256()
+        n = 0
+        for row in rows:
+            h.update(repr(row).encode())
+            n += 1
+        trials = conn.execute(
+            "SELECT p.code, t.schedule_index, t.attempt, t.status, t.outcome, t.duration_s,"
+            " t.n_samples, e.t_s, e.kind, e.detail FROM trials t"
+            " JOIN participants p ON p.id = t.participant_id"
+            " LEFT JOIN events e ON e.trial_id = t.id"
+            " ORDER BY p.code, t.schedule_index, t.attempt, e.id"
+        )
+        g = hashlib.sha256()
+        for row in trials:
+            g.update(repr(row).encode())
+    return h.hexdigest(), g.hexdigest(), n
+
+
+def run_tree(tree: Path, out: Path, workers: int) -> tuple[float, str, str, int]:
+    """(CPU seconds, samples' hash, trials' hash, steps) of one 4 x 1 dry-run of ``tree``."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    args = [sys.executable, "-c", _CLI, "dry-run", "--participants", "4", "--sets", "1"]
+    args += ["--out", str(out), "--workers", str(workers), "--no-analysis"]
+    protocol = tree / "protocols" / "ngsc_2020.toml"
+    args += ["--protocol", str(protocol)]
+    subprocess.run(args, env=env, check=True, cwd=out.parent, capture_output=True)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    samples, trials, steps = sample_hash(out / "study.db")
+    return cpu, samples, trials, steps
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--before", default="HEAD~1", help="git ref to compare with")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+
+    tmp = Path(tempfile.mkdtemp(prefix="same-samples-"))
+    before_tree = tmp / "before"
+    subprocess.run(
+        ["git", "worktree", "add", "--detach", str(before_tree), args.before],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+    )
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", args.before], cwd=ROOT, capture_output=True, text=True
+    ).stdout.strip()
+    print(f"load average before: {os.getloadavg()[0]:.2f}")
+    print(f"before: {args.before} ({commit}); after: this tree ({ROOT})")
+    per_step: dict[str, list[float]] = {"before": [], "after": []}
+    hashes: dict[str, set[tuple[str, str]]] = {"before": set(), "after": set()}
+    try:
+        for k in range(args.rounds):
+            for name, tree in (("before", before_tree), ("after", ROOT)):
+                cpu, samples, trials, steps = run_tree(tree, tmp / f"{name}-{k}", args.workers)
+                per_step[name].append(cpu / steps)
+                hashes[name].add((samples, trials))
+                print(
+                    f"round {k + 1} {name:>6}: {steps} steps, {cpu:.1f} s CPU,"
+                    f" {cpu / steps * 1e6:.0f} us/step, samples {samples[:16]},"
+                    f" trials+events {trials[:16]}"
+                )
+    finally:
+        subprocess.run(
+            ["git", "worktree", "remove", "--force", str(before_tree)], cwd=ROOT, check=False
+        )
+    b = statistics.median(per_step["before"])
+    a = statistics.median(per_step["after"])
+    print(f"per-step CPU, median of {args.rounds}: before {b * 1e6:.0f} us, after {a * 1e6:.0f} us")
+    print(f"ratio after / before: {a / b:.3f}")
+    same_samples = {s for s, _ in hashes["before"]} == {s for s, _ in hashes["after"]}
+    same_trials = {t for _, t in hashes["before"]} == {t for _, t in hashes["after"]}
+    one = len(hashes["before"] | hashes["after"]) == 1
+    print(f"samples identical: {same_samples}; trials and events identical: {same_trials}")
+    if not one:
+        print("runs disagree:", sorted(hashes["before"] | hashes["after"]))
+    return 0 if same_samples else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
