@@ -24,7 +24,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import pandas as pd
@@ -471,7 +471,7 @@ def _anova_markdown(anova: pd.DataFrame) -> str:
                 "note": r["note"],
             }
         )
-    return pd.DataFrame(rows).to_markdown(index=False, disable_numparse=True)
+    return cast(str, pd.DataFrame(rows).to_markdown(index=False, disable_numparse=True))
 
 
 def _posthoc_markdown(posthoc: pd.DataFrame) -> str:
@@ -486,7 +486,7 @@ def _posthoc_markdown(posthoc: pd.DataFrame) -> str:
             "hedges_g": posthoc["hedges_g"].map(lambda v: _num(v, 3)),
         }
     )
-    return frame.to_markdown(index=False, disable_numparse=True)
+    return cast(str, frame.to_markdown(index=False, disable_numparse=True))
 
 
 def _sentence(metric: str, s: MetricStats) -> str:

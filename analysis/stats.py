@@ -218,14 +218,18 @@ def rm_anova(
         np2 = pg.rm_anova(frame, dv=dv, within=within, subject=subject, effsize="np2")
     # pingouin drops the columns it cannot compute (all-NaN), so read them with .get.
     a = aov.iloc[0]
-    get = lambda key: float(a[key]) if key in a and pd.notna(a[key]) else np.nan  # noqa: E731
+
+    def get(key: str) -> float:
+        return float(a[key]) if key in a and pd.notna(a[key]) else np.nan
+
     row = _empty_row(dv, "rm_anova")
     eps = get("eps")
+    f_value = get("F")
     row.update(
         n_subjects=int(frame[subject].nunique()),
         df1=get("ddof1"),
         df2=get("ddof2"),
-        F=get("F"),
+        F=f_value,
         p=get("p_unc"),
         mauchly_W=get("W_spher"),
         mauchly_p=get("p_spher"),
@@ -237,7 +241,7 @@ def rm_anova(
         ges=get("ng2"),
         np2=float(np2.iloc[0]["np2"]) if "np2" in np2 else np.nan,
     )
-    if not np.isfinite(row["F"]):  # type: ignore[arg-type]
+    if not np.isfinite(f_value):
         row.update(status="undefined", note="pingouin returned no finite F")
     return pd.DataFrame([row], columns=list(ANOVA_COLUMNS))
 

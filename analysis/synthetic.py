@@ -1,11 +1,27 @@
-"""Build synthetic study databases with the agreed schema, for tests and benchmarks.
+"""Build synthetic study databases with the study's schema, for tests and benchmarks.
 
-The tables are declared here with plain SQLAlchemy Core, with the table and
-column names of ``study/storage.py``, so the analysis can be tested without
-the platform. The data are made up: trajectories that go from the start to
-the target and on to the place position around the obstacle, with per-method
-effects on duration, detour and command disagreement so that the statistics
-have something to find. They are not a simulation of the study.
+The tables are the platform's own, `study.record.schema` (the one module of
+``study`` that the analysis may import: it needs only SQLAlchemy):
+`write_tables` runs ``Base.metadata.create_all`` and inserts rows that satisfy
+its NOT NULL columns, foreign keys and check constraints, so a synthetic
+database passes `study.record.database.check_schema`. The sample and event
+columns come from `SAMPLE_COLUMNS` / `EVENT_COLUMNS`; nothing here declares a
+column again.
+
+The data are made up: trajectories that go from the start to the target and
+on to the place position around the obstacle, with per-method effects on
+duration, detour and command disagreement so that the statistics have
+something to find. They are not a simulation of the study, and every row
+says so: the ``meta`` row ``created_by``, the ``studies`` title, a placeholder
+``protocols`` row (hash ``"synthetic"``, which is not a SHA-256; its TOML is a
+comment and its canonical JSON the `SyntheticConfig`), and ``runner``
+``"synthetic"`` on every trial. No controller ran, so the samples have what
+the scripted runner writes: no robot action (``robot_*`` NULL), ``alpha`` 0,
+F^-1 the identity, uniform beliefs over the phase's goals, ``extras`` NULL.
+The trials are in a random order within each set rather than in method
+blocks; ``block_index`` numbers consecutive runs of ``len(environments)``
+episodes. Times are a fixed date (`SYNTHETIC_TIME`), so the same config
+gives the same database.
 
 Example::
 
@@ -15,98 +31,31 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
+import datetime as dt
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pandas as pd
 import sqlalchemy as sa
 
+from study.record.schema import SCHEMA_VERSION, Base
+
 METHODS: tuple[str, ...] = ("DC", "NG", "LB", "OA")
 LABELS: dict[str, str] = {"DC": "Mode A", "NG": "Mode B", "LB": "Mode C", "OA": "Mode D"}
 CONTROL_RATE_HZ = 30.0
-
-metadata = sa.MetaData()
-
-participants_table = sa.Table(
-    "participants",
-    metadata,
-    sa.Column("id", sa.Integer, primary_key=True),
-    sa.Column("code", sa.String, nullable=False),
-    sa.Column("protocol_hash", sa.String),
-    sa.Column("study_id", sa.Integer),
-    sa.Column("simulated", sa.Boolean),
-)
-trials_table = sa.Table(
-    "trials",
-    metadata,
-    sa.Column("id", sa.Integer, primary_key=True),
-    sa.Column("participant_id", sa.Integer, sa.ForeignKey("participants.id"), nullable=False),
-    sa.Column("schedule_index", sa.Integer),
-    sa.Column("set_index", sa.Integer),
-    sa.Column("episode_index", sa.Integer),
-    sa.Column("method", sa.String),
-    sa.Column("method_label", sa.String),
-    sa.Column("environment", sa.String),
-    sa.Column("practice", sa.Boolean),
-    sa.Column("status", sa.String),
-    sa.Column("attempt", sa.Integer),
-    sa.Column("reason", sa.String),
-    sa.Column("outcome", sa.String),
-    sa.Column("success", sa.Boolean),
-    sa.Column("started_at", sa.String),
-    sa.Column("ended_at", sa.String),
-    sa.Column("duration_s", sa.Float),
-    sa.Column("n_samples", sa.Integer),
-    sa.Column("runner", sa.String),
-)
-samples_table = sa.Table(
-    "samples",
-    metadata,
-    sa.Column("trial_id", sa.Integer, sa.ForeignKey("trials.id"), nullable=False),
-    sa.Column("step", sa.Integer, nullable=False),
-    sa.Column("t_s", sa.Float),
-    sa.Column("phase", sa.String),
-    sa.Column("x_m", sa.Float),
-    sa.Column("y_m", sa.Float),
-    sa.Column("yaw_rad", sa.Float),
-    sa.Column("user_vx", sa.Float),
-    sa.Column("user_vy", sa.Float),
-    sa.Column("user_wz", sa.Float),
-    sa.Column("cmd_vx", sa.Float),
-    sa.Column("cmd_vy", sa.Float),
-    sa.Column("cmd_wz", sa.Float),
-    sa.Column("robot_vx", sa.Float),
-    sa.Column("robot_vy", sa.Float),
-    sa.Column("robot_rot_cos", sa.Float),
-    sa.Column("robot_rot_sin", sa.Float),
-    sa.Column("alpha", sa.Float),
-    sa.Column("f_inv_xx", sa.Float),
-    sa.Column("f_inv_xy", sa.Float),
-    sa.Column("f_inv_yy", sa.Float),
-    sa.Column("beliefs", sa.Text),
-    sa.Column("grasped", sa.Boolean),
-    sa.Column("obstacle_distance_m", sa.Float),
-    sa.Column("loop_period_s", sa.Float),
-    sa.PrimaryKeyConstraint("trial_id", "step"),
-)
-events_table = sa.Table(
-    "events",
-    metadata,
-    sa.Column("id", sa.Integer, primary_key=True),
-    sa.Column("trial_id", sa.Integer, sa.ForeignKey("trials.id")),
-    sa.Column("t_s", sa.Float),
-    sa.Column("kind", sa.String),
-    sa.Column("detail", sa.Text),
-)
-environments_table = sa.Table(
-    "environments",
-    metadata,
-    sa.Column("id", sa.Integer, primary_key=True),
-    sa.Column("study_id", sa.Integer),
-    sa.Column("name", sa.String),
-    sa.Column("spec", sa.Text),
-)
+#: Duration of a timed-out synthetic trial, and every trial's ``timeout_s``.
+TIMEOUT_S = 60.0
+#: Placeholder protocol hash of every synthetic row (not a SHA-256: nothing was hashed).
+PROTOCOL_HASH = "synthetic"
+#: The fixed (naive UTC) time stamped on the synthetic rows that need one.
+SYNTHETIC_TIME = dt.datetime(2000, 1, 1)
+#: ``meta.created_by`` and the ``runner`` of every synthetic trial name this module.
+CREATED_BY = "analysis.synthetic (synthetic test data)"
+RUNNER = "synthetic"
 
 
 def environment_specs() -> dict[str, dict[str, object]]:
@@ -155,20 +104,38 @@ class SyntheticConfig:
 
 
 def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[str, pd.DataFrame]:
-    """Return DataFrames for every table of a synthetic study, keyed by table name."""
+    """Return DataFrames for every table of a synthetic study, keyed by table name.
+
+    The keys are the tables of `study.record.schema` ("meta", "studies",
+    "protocols", "environments", "participants", "trials", "samples",
+    "events"); each frame has its table's columns in table order, NaN/None
+    where the column is NULL. `write_tables` writes them.
+    """
     rng = np.random.default_rng(config.seed)
     specs = environment_specs()
+    n = config.n_participants
     participants = pd.DataFrame(
         {
-            "id": np.arange(1, config.n_participants + 1),
-            "code": [f"P{i:02d}" for i in range(1, config.n_participants + 1)],
-            "protocol_hash": "synthetic",
+            "id": np.arange(1, n + 1),
+            "code": [f"P{i:02d}" for i in range(1, n + 1)],
+            "protocol_hash": PROTOCOL_HASH,
             "study_id": config.study_id,
             "simulated": True,
+            "method_row": np.arange(n) % len(config.methods),
+            "environment_row": np.arange(n) % len(config.environments),
+            "created_at": SYNTHETIC_TIME,
         }
     )
+    trial_constants: dict[str, object] = {
+        "timeout_s": TIMEOUT_S,
+        "control_rate_hz": config.control_rate_hz,
+        "controller_seed": config.seed % 2**31,  # like the platform: one seed for every trial
+        "runner": RUNNER,
+        "protocol_hash": PROTOCOL_HASH,
+    }
     trial_rows: list[dict[str, object]] = []
     sample_blocks: list[pd.DataFrame] = []
+    aborts: list[dict[str, object]] = []
     trial_id = 0
     for pid in participants["id"]:
         skill = rng.normal(1.0, 0.15)
@@ -179,21 +146,27 @@ def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[s
             order = rng.permutation(len(episodes))
             for episode_index, k in enumerate(order, start=1):
                 method, env = episodes[k]
+                block_index = (episode_index - 1) // len(config.environments) + 1
                 attempt = 1
                 if rng.random() < config.aborted_rate:
                     trial_id += 1
+                    reason = "joystick unplugged"
                     trial_rows.append(
                         _trial_row(
-                            trial_id, pid, schedule_index, set_index, episode_index, method,
-                            env, "aborted", attempt, "joystick unplugged", None, None, None,
+                            trial_id, pid, schedule_index, set_index, episode_index, block_index,
+                            method, env, "aborted", attempt, reason, None, None, None,
                         )
+                        | trial_constants
                     )  # fmt: skip
+                    aborts.append(
+                        {"trial_id": trial_id, "t_s": 0.0, "kind": "abort", "detail": reason}
+                    )
                     attempt += 1
                 trial_id += 1
                 timeout = bool(rng.random() < config.timeout_rate)
                 duration = max(4.0, rng.normal(config.mean_duration_s[method] * skill, 1.5))
                 if timeout:
-                    duration = 60.0
+                    duration = TIMEOUT_S
                 samples = _trajectory(
                     rng, trial_id, specs[env], duration, config.control_rate_hz,
                     config.detour_m[method],
@@ -202,10 +175,11 @@ def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[s
                 sample_blocks.append(samples)
                 trial_rows.append(
                     _trial_row(
-                        trial_id, pid, schedule_index, set_index, episode_index, method, env,
-                        "completed", attempt, None, "timeout" if timeout else "success",
-                        not timeout, duration,
+                        trial_id, pid, schedule_index, set_index, episode_index, block_index,
+                        method, env, "completed", attempt, None,
+                        "timeout" if timeout else "success", not timeout, duration,
                     )
+                    | trial_constants
                 )  # fmt: skip
                 trial_rows[-1]["n_samples"] = len(samples)
                 schedule_index += 1
@@ -217,12 +191,63 @@ def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[s
             "spec": [json.dumps(specs[e]) for e in config.environments],
         }
     )
-    return {
-        "participants": participants,
-        "trials": pd.DataFrame(trial_rows),
-        "samples": pd.concat(sample_blocks, ignore_index=True),
+    trials = pd.DataFrame(trial_rows)
+    samples_frame = pd.concat(sample_blocks, ignore_index=True) if sample_blocks else pd.DataFrame()
+    frames = {
+        **_study_tables(config),
         "environments": environments,
+        "participants": participants,
+        "trials": trials,
+        "samples": samples_frame,
+        "events": _events(aborts, trials, samples_frame, specs),
     }
+    return {name: _conform(frame, Base.metadata.tables[name]) for name, frame in frames.items()}
+
+
+def _study_tables(config: SyntheticConfig) -> dict[str, pd.DataFrame]:
+    """The ``meta``, ``studies`` and ``protocols`` rows, each saying that the study is synthetic."""
+    canonical = json.dumps(
+        {
+            "generator": "analysis.synthetic",
+            "synthetic": True,
+            "config": dataclasses.asdict(config),
+        },
+        sort_keys=True,
+        separators=(",", ":"),
+    )
+    meta = pd.DataFrame(
+        {
+            "key": ["schema_version", "created_at", "created_by"],
+            "value": [str(SCHEMA_VERSION), SYNTHETIC_TIME.isoformat(), CREATED_BY],
+        }
+    )
+    studies = pd.DataFrame(
+        [
+            {
+                "id": config.study_id,
+                "name": "synthetic",
+                "title": "Synthetic study (analysis.synthetic): made-up data, not participants",
+                "protocol_hash": PROTOCOL_HASH,
+                "seed": config.seed,
+                "created_at": SYNTHETIC_TIME,
+            }
+        ]
+    )
+    protocols = pd.DataFrame(
+        [
+            {
+                "hash": PROTOCOL_HASH,
+                "study_id": config.study_id,
+                "name": "synthetic",
+                "version": "0",
+                "source_path": "<synthetic: analysis.synthetic>",
+                "toml_text": "# Synthetic placeholder (analysis.synthetic): no protocol read.\n",
+                "canonical_json": canonical,
+                "added_at": SYNTHETIC_TIME,
+            }
+        ]
+    )
+    return {"meta": meta, "studies": studies, "protocols": protocols}
 
 
 def _trial_row(
@@ -231,6 +256,7 @@ def _trial_row(
     schedule_index: int,
     set_index: int,
     episode_index: int,
+    block_index: int,
     method: str,
     environment: str,
     status: str,
@@ -246,6 +272,7 @@ def _trial_row(
         "schedule_index": schedule_index,
         "set_index": set_index,
         "episode_index": episode_index,
+        "block_index": block_index,
         "method": method,
         "method_label": LABELS.get(method, method),
         "environment": environment,
@@ -259,8 +286,57 @@ def _trial_row(
         "ended_at": None,
         "duration_s": duration_s,
         "n_samples": None,
-        "runner": "synthetic",
     }
+
+
+def _events(
+    aborts: list[dict[str, object]],
+    trials: pd.DataFrame,
+    samples: pd.DataFrame,
+    specs: dict[str, dict[str, object]],
+) -> pd.DataFrame:
+    """Every trial's events: ``abort``, or ``first_input``, ``grasp`` and (on success) ``release``.
+
+    Read off the samples: the first step with a user command, the first
+    grasped step, and the last step of a successful trial.
+    """
+    columns = ["trial_id", "t_s", "kind", "detail"]
+    if samples.empty:
+        frame = pd.DataFrame(aborts, columns=columns)
+        frame.insert(0, "id", np.arange(1, len(frame) + 1))
+        return frame
+    env_of = trials.set_index("id")["environment"]
+    target = {
+        int(tid): int(specs[env]["target_index"])  # type: ignore[call-overload]
+        for tid, env in env_of.items()
+    }
+    moving = (samples["user_vx"] != 0.0) | (samples["user_vy"] != 0.0)
+    first_input = samples.loc[moving, ["trial_id", "t_s"]].drop_duplicates("trial_id")
+    first_input = first_input.assign(kind="first_input", detail="")
+    grasp = samples.loc[samples["grasped"].astype(bool), ["trial_id", "t_s"]]
+    grasp = grasp.drop_duplicates("trial_id").assign(kind="grasp")
+    grasp["detail"] = [json.dumps({"object": target[t], "target": True}) for t in grasp["trial_id"]]
+    succeeded = trials.loc[trials["success"].eq(True), "id"]
+    last = samples.drop_duplicates("trial_id", keep="last")
+    last = last[last["trial_id"].isin(succeeded)]
+    release = last[["trial_id", "t_s"]].assign(kind="release")
+    release["detail"] = [
+        json.dumps(
+            {
+                "object": target[t],
+                "target": True,
+                "x_m": round(float(x), 5),
+                "y_m": round(float(y), 5),
+                "success": True,
+            }
+        )
+        for t, x, y in zip(last["trial_id"], last["x_m"], last["y_m"], strict=True)
+    ]
+    frames = [pd.DataFrame(aborts, columns=columns), first_input, grasp, release]
+    frame = pd.concat([f[columns] for f in frames if len(f)], ignore_index=True)
+    frame = frame.sort_values(["trial_id", "t_s"], kind="stable", ignore_index=True)
+    frame.insert(0, "id", np.arange(1, len(frame) + 1))
+    return frame
 
 
 def _trajectory(
@@ -273,9 +349,15 @@ def _trajectory(
     disagreement_rad: float,
     timeout: bool,
 ) -> pd.DataFrame:
-    """Return samples of a start -> target -> place path bent away from the obstacle."""
+    """Return samples of a start -> target -> place path bent away from the obstacle.
+
+    No controller runs: the robot action is NULL (the columns are left out),
+    alpha 0, F^-1 the identity, and the beliefs uniform over the phase's goals
+    (the objects while picking, the place position while placing).
+    """
     start = spec["start"]
-    target = spec["objects"][spec["target_index"]]  # type: ignore[index]
+    objects = spec["objects"]
+    target = objects[spec["target_index"]]  # type: ignore[index]
     place = spec["place"]
     obstacle = spec["obstacle"]
     pts = np.array(
@@ -319,6 +401,8 @@ def _trajectory(
         obstacle["radius_m"]  # type: ignore[index]
     )
     half = len(path) // 2
+    n_objects = len(objects)  # type: ignore[arg-type]
+    pick_beliefs = json.dumps([1.0 / n_objects] * n_objects)
     return pd.DataFrame(
         {
             "trial_id": trial_id,
@@ -334,6 +418,11 @@ def _trajectory(
             "cmd_vx": cmd[:, 0],
             "cmd_vy": cmd[:, 1],
             "cmd_wz": 0.0,
+            "alpha": 0.0,
+            "f_inv_xx": 1.0,
+            "f_inv_xy": 0.0,
+            "f_inv_yy": 1.0,
+            "beliefs": np.where(steps < half, pick_beliefs, json.dumps([1.0])),
             "grasped": steps >= half,
             "obstacle_distance_m": obstacle_distance,
             "loop_period_s": 1.0 / rate_hz,
@@ -341,37 +430,89 @@ def _trajectory(
     )
 
 
-def write_tables(db: str | sa.Engine, tables: dict[str, pd.DataFrame]) -> sa.Engine:
-    """Create the schema in ``db`` and insert the given DataFrames; return the Engine.
+def _conform(frame: pd.DataFrame, table: sa.Table) -> pd.DataFrame:
+    """``frame`` with exactly ``table``'s columns in table order; a left-out column is NULL.
 
-    Rows go through the DBAPI cursor's ``executemany`` with plain tuples:
-    SQLAlchemy's per-row dicts take ten times longer for 350,000 samples.
+    Raises `ValueError` for a column the table does not have, or a NOT NULL
+    column without values (a column added to the schema that this module
+    does not fill yet).
+    """
+    unknown = [c for c in frame.columns if c not in table.c]
+    if unknown:
+        raise ValueError(f"table {table.name!r} has no column(s) {unknown}")
+    missing = [c.name for c in table.c if c.name not in frame.columns and not c.nullable]
+    if missing and len(frame):
+        raise ValueError(f"synthetic {table.name!r} rows have no value for NOT NULL {missing}")
+    return frame.reindex(columns=[c.name for c in table.c])
+
+
+def write_tables(db: str | sa.Engine, tables: dict[str, pd.DataFrame]) -> sa.Engine:
+    """Create the study schema in ``db``, insert the given DataFrames and return the Engine.
+
+    The schema is `study.record.schema`'s (``Base.metadata.create_all``);
+    ``tables`` maps table names to frames (`make_synthetic_tables`), whose
+    columns must be columns of the table (a left-out column is NULL). The
+    tables are written parents first; on SQLite the foreign keys are checked
+    before the commit, and a violation raises `ValueError`.
+
+    Rows go through the DBAPI cursor's ``executemany`` with plain tuples
+    (booleans, times through their column type's bind processor): SQLAlchemy's
+    per-row dicts take ten times longer for 350,000 samples.
     """
     engine = db if isinstance(db, sa.Engine) else sa.create_engine(db)
-    metadata.create_all(engine)
-    marker = {"qmark": "?", "format": "%s", "pyformat": "%s"}.get(engine.dialect.paramstyle)
+    unknown = sorted(set(tables) - set(Base.metadata.tables))
+    if unknown:
+        raise ValueError(f"no table(s) {unknown} in the study schema")
+    Base.metadata.create_all(engine)
+    dialect = engine.dialect
+    marker = {"qmark": "?", "format": "%s", "pyformat": "%s"}.get(dialect.paramstyle)
     if marker is None:
-        raise ValueError(f"unsupported DBAPI paramstyle {engine.dialect.paramstyle!r}")
-    order = ("participants", "environments", "trials", "samples", "events")
+        raise ValueError(f"unsupported DBAPI paramstyle {dialect.paramstyle!r}")
+    quote = dialect.identifier_preparer
     with engine.begin() as conn:
         cursor = conn.connection.dbapi_connection.cursor()  # type: ignore[union-attr]
-        for name in order:
-            if name not in tables or tables[name].empty:
+        for table in Base.metadata.sorted_tables:
+            frame = tables.get(table.name)
+            if frame is None or frame.empty:
                 continue
-            frame = tables[name]
-            cols = [c for c in frame.columns if c in metadata.tables[name].c]
+            unknown = [c for c in frame.columns if c not in table.c]
+            if unknown:
+                raise ValueError(f"table {table.name!r} has no column(s) {unknown}")
+            cols = [c for c in table.c if c.name in frame.columns]
             sql = (
-                f"INSERT INTO {name} ({', '.join(cols)}) VALUES ({', '.join([marker] * len(cols))})"
+                f"INSERT INTO {quote.format_table(table)}"
+                f" ({', '.join(quote.quote(c.name) for c in cols)})"
+                f" VALUES ({', '.join([marker] * len(cols))})"
             )
-            columns = []
-            for c in cols:
-                values = frame[c].tolist()  # Python scalars
-                if frame[c].isna().any():
-                    values = [None if v is None or v != v else v for v in values]
-                columns.append(values)
+            columns = [_db_values(frame[c.name], c, dialect) for c in cols]
             cursor.executemany(sql, list(zip(*columns, strict=True)))
         cursor.close()
+        if dialect.name == "sqlite":
+            broken = conn.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
+            if broken:
+                raise ValueError(
+                    f"{len(broken)} row(s) break a foreign key (table, rowid, parent): "
+                    + ", ".join(f"({r[0]}, {r[1]}, {r[2]})" for r in broken[:10])
+                )
     return engine
+
+
+def _db_values(series: pd.Series, column: sa.Column[Any], dialect: sa.Dialect) -> list[Any]:
+    """The values of ``series`` as the DBAPI takes them for ``column``: NaN is None."""
+    values: list[Any]
+    if series.dtype.kind == "M":  # datetime64 -> datetime.datetime
+        values = [None if pd.isna(v) else v.to_pydatetime() for v in series]
+    elif series.isna().any():
+        values = series.astype(object).where(series.notna(), None).tolist()
+    else:
+        values = series.tolist()  # Python scalars
+    if isinstance(column.type, sa.Integer) and series.dtype.kind == "f":
+        values = [None if v is None else int(v) for v in values]
+    process: Callable[[Any], Any] | None = column.type.dialect_impl(dialect).bind_processor(dialect)
+    numeric = isinstance(column.type, sa.Integer | sa.Float) and series.dtype.kind in "fiu"
+    if process is not None and not numeric:  # a float column's values are floats already
+        values = [process(v) for v in values]
+    return values
 
 
 def write_synthetic_study(

@@ -8,6 +8,7 @@ is the number of participants with a value.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import cast
 
 import numpy as np
 import pandas as pd
@@ -89,7 +90,7 @@ def table_one_wide(
 
 def table_one_markdown(tidy: pd.DataFrame, *, within: str = "method") -> str:
     """Return Table I as a GitHub Markdown table (mean ± SD)."""
-    return table_one_wide(tidy, within=within).to_markdown(index=False)
+    return cast(str, table_one_wide(tidy, within=within).to_markdown(index=False))
 
 
 def table_one_csv(tidy: pd.DataFrame, *, within: str = "method") -> str:
@@ -101,7 +102,7 @@ def table_one_csv(tidy: pd.DataFrame, *, within: str = "method") -> str:
     cols = {f"{m}_{stat}": wide[(stat, m)] for m in metrics for stat in ("mean", "sd", "n")}
     frame = pd.DataFrame(cols)
     frame.index.name = within
-    return frame.reset_index().to_csv(index=False)
+    return cast(str, frame.reset_index().to_csv(index=False))
 
 
 def table_one_latex(

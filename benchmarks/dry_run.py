@@ -31,8 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from trial_loop import bare_ik, ng_trial  # noqa: E402
 
 import ngsc  # noqa: E402
-from study.dryrun import dry_run  # noqa: E402
-from study.scene import Scene, SceneConfig  # noqa: E402
+from study.runtime.dryrun import dry_run  # noqa: E402
+from study.sim.scene import Scene, SceneConfig  # noqa: E402
 
 
 def reference_step_s() -> float:

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from ngsc.network import NetworkConfig
-from study.train_policy import PipelineParams, train_policy_weights, write_weights
+from study.cli.train_policy import PipelineParams, train_policy_weights, write_weights
 
 
 def main() -> None:

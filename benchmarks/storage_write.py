@@ -26,10 +26,10 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from study import storage
-from study.protocol import load_protocol
-from study.runner import TrialOutcome, TrialRecorder
-from study.session import init_study
+from study.config.protocol import load_protocol
+from study.record import database, schema
+from study.record.recorder import TrialOutcome, TrialRecorder
+from study.runtime.session import init_study
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 1800  # 60 s at 30 Hz
@@ -69,10 +69,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "bench.db"
         init_study(db, load_protocol(REPO / "protocols" / "ngsc_2020.toml"))
-        engine = storage.open_engine(db)
+        engine = database.open_engine(db)
         with Session(engine) as s:
-            study_hash = storage.get_study(s).protocol_hash
-            trial_ids = list(s.scalars(select(storage.Trial.id).order_by(storage.Trial.id)))
+            study_hash = database.get_study(s).protocol_hash
+            trial_ids = list(s.scalars(select(schema.Trial.id).order_by(schema.Trial.id)))
         need = 2 * args.repeats + 1
         if len(trial_ids) < need:
             raise SystemExit(f"need {need} planned trials, the study has {len(trial_ids)}")
@@ -81,7 +81,7 @@ def main() -> None:
         probe = TrialRecorder(engine, trial_ids[0])
         buffer_us = _fill(probe) * 1e6
         template = probe.samples
-        columns = storage.SAMPLE_COLUMNS
+        columns = schema.SAMPLE_COLUMN_NAMES
         sql = (
             f"INSERT INTO samples ({', '.join(columns)}) VALUES ({', '.join('?' for _ in columns)})"
         )
@@ -96,8 +96,8 @@ def main() -> None:
         for i in range(args.repeats):
             # ours: a trial marked running, its 1,800 buffered samples, finish()
             tid = trial_ids[1 + 2 * i]
-            storage.mark_running(
-                engine, tid, runner="bench", protocol_hash=study_hash, started_at=storage.utcnow()
+            database.mark_running(
+                engine, tid, runner="bench", protocol_hash=study_hash, started_at=schema.utcnow()
             )
             rec = TrialRecorder(engine, tid)
             rec.samples = [(tid, *row[1:]) for row in template]

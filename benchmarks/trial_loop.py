@@ -26,11 +26,13 @@ import numpy as np
 import ngsc
 from ngsc.network import load_policy
 from ngsc.policy import RobotPolicy
-from study import storage
-from study.devices import DeviceAction, GoalSeeker, ScriptedDevice
-from study.runner import TrialRecorder
-from study.scene import ARM_JOINTS, GRASP_LINK, Scene, SceneConfig
-from study.trial_loop import LoopConfig, run_trial
+from study.devices.base import DeviceAction
+from study.devices.scripted import GoalSeeker, ScriptedDevice
+from study.record import schema
+from study.record.recorder import TrialRecorder
+from study.runtime.trial_loop import LoopConfig, run_trial
+from study.sim.ik import ARM_JOINTS, GRASP_LINK
+from study.sim.scene import Scene, SceneConfig
 
 
 class Timed:
@@ -80,7 +82,7 @@ def ng_trial(
     if parts is not None:
         parts["controller"] = step.seconds
         parts["network"] = network.seconds
-    i = storage.SAMPLE_COLUMNS.index("x_m")
+    i = schema.SAMPLE_COLUMN_NAMES.index("x_m")
     path = np.array([r[i : i + 3] for r in rec.samples], dtype=float)  # x_m, y_m, yaw_rad
     return dt, len(rec.samples), path
 
@@ -149,9 +151,9 @@ def main() -> None:
             ngsc.make_controller("DC"),
             env,
             rec,
-            LoopConfig(timeout_s=args.realtime_s, realtime=True),
+            LoopConfig(rules=ngsc.TaskRules(timeout_s=args.realtime_s), realtime=True),
         )
-        k = storage.SAMPLE_COLUMNS.index("loop_period_s")
+        k = schema.SAMPLE_COLUMN_NAMES.index("loop_period_s")
         periods = np.array([r[k] for r in rec.samples[1:]]) * 1e3
         q = np.percentile(periods, [1, 50, 99, 99.9])
         print(

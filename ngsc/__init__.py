@@ -36,8 +36,11 @@ from ngsc.geometry import (
     sample_environment,
     signed_distance,
     signed_distance_gradient,
+    wrap_angle,
 )
 from ngsc.policy import AnalyticExpert, ExpertParams, RobotPolicy, make_states
+from ngsc.task import TaskRules
+from ngsc.types import FloatArray
 
 __version__ = "0.1.0"
 
@@ -57,6 +60,7 @@ __all__ = [
     "Error",
     "ExpertParams",
     "FisherParams",
+    "FloatArray",
     "InvalidBeliefsError",
     "InvalidEnvironmentError",
     "InvalidParameterError",
@@ -65,6 +69,7 @@ __all__ = [
     "RobotPolicy",
     "SamplerParams",
     "StepContext",
+    "TaskRules",
     "UnknownControllerError",
     "Workspace",
     "arbitration",
@@ -77,4 +82,5 @@ __all__ = [
     "sample_environment",
     "signed_distance",
     "signed_distance_gradient",
+    "wrap_angle",
 ]

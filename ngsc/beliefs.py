@@ -24,11 +24,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from ngsc.errors import InvalidBeliefsError, InvalidParameterError
-
-FloatArray = NDArray[np.float64]
+from ngsc.types import FloatArray
 
 BeliefMethod = Literal["distance", "maxent"]
 

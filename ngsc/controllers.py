@@ -22,15 +22,14 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from ngsc.beliefs import BeliefParams, check_beliefs, confidence, predict_beliefs
 from ngsc.errors import InvalidParameterError, InvalidStateError, UnknownControllerError
 from ngsc.fisher import FisherParams, FisherPlan, compute_fisher
-from ngsc.geometry import Cylinder, signed_distance, signed_distance_gradient
+from ngsc.geometry import Cylinder, signed_distance, signed_distance_gradient, wrap_angle
 from ngsc.policy import ROTATION, VELOCITY, AnalyticExpert, RobotPolicy, make_states
-
-FloatArray = NDArray[np.float64]
+from ngsc.types import FloatArray
 
 
 @dataclass(frozen=True)
@@ -151,10 +150,6 @@ def _check_vector(value: ArrayLike, n: int, name: str) -> FloatArray:
     if not _all_finite(v):
         raise InvalidStateError(f"{name} must be finite, got {v.tolist()}")
     return v
-
-
-def _wrap_angle(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class Controller(ABC):
@@ -305,7 +300,7 @@ class LinearBlending(Controller):
         if norm > 1e-12:
             u[:2] = blend * (speed / norm)
         target_yaw = math.atan2(a_r[ROTATION][1], a_r[ROTATION][0])
-        yaw_error = _wrap_angle(target_yaw - float(pose[2]))
+        yaw_error = wrap_angle(target_yaw - float(pose[2]))
         sat = self.params.blending.yaw_saturation_rad
         omega_r = abs(float(a_h[2])) * max(-1.0, min(1.0, yaw_error / sat))
         u[2] = alpha * omega_r + (1.0 - alpha) * a_h[2]

@@ -11,14 +11,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from ngsc.errors import InvalidParameterError
 from ngsc.fisher import FisherParams, FisherPlan, compute_fisher
 from ngsc.geometry import Environment, SamplerParams, sample_environment, signed_distance
 from ngsc.policy import RobotPolicy
-
-FloatArray = NDArray[np.float64]
 
 HELD_OUT_KEY = 0x4E47_5343  # "NGSC"
 _SAMPLER = SamplerParams()

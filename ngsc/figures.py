@@ -17,16 +17,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from ngsc.beliefs import BeliefParams, predict_beliefs
 from ngsc.errors import Error, InvalidParameterError
 from ngsc.fisher import FisherParams, FisherPlan, compute_fisher
 from ngsc.geometry import Environment, signed_distance
 from ngsc.policy import RobotPolicy
-
-FloatArray = NDArray[np.float64]
-
+from ngsc.types import FloatArray
 
 _FISHER = FisherParams()
 _BELIEFS = BeliefParams()

@@ -63,13 +63,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from ngsc.errors import InvalidParameterError
 from ngsc.geometry import Cylinder, signed_distance, signed_distance_gradient
 from ngsc.policy import GOAL, GRIPPER, OBSTACLE, STATE_DIM, VELOCITY, RobotPolicy
-
-FloatArray = NDArray[np.float64]
+from ngsc.types import FloatArray
 
 
 @dataclass(frozen=True)

@@ -19,14 +19,32 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
+from typing import overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from ngsc.errors import InvalidEnvironmentError, InvalidParameterError
+from ngsc.types import FloatArray
 
-FloatArray = NDArray[np.float64]
+#: a full turn (rad)
+FULL_TURN = 2.0 * math.pi
+
+
+@overload
+def wrap_angle(angle: float, period: float = FULL_TURN) -> float: ...
+@overload
+def wrap_angle(angle: FloatArray, period: float = FULL_TURN) -> FloatArray: ...
+def wrap_angle(angle: float | FloatArray, period: float = FULL_TURN) -> float | FloatArray:
+    """``angle`` (rad) wrapped into [-period / 2, period / 2): the one angle helper.
+
+    ``period`` is a full turn for a heading, ``math.pi`` for the gripper's
+    yaw, which its two symmetric fingers make the same as yaw + pi. Works
+    on Python floats (per-step code) and on arrays alike.
+    """
+    half = period / 2.0
+    return (angle + half) % period - half
 
 
 @dataclass(frozen=True)

@@ -38,8 +38,8 @@ from numpy.typing import NDArray
 
 from ngsc.errors import InvalidParameterError
 from ngsc.geometry import TABLE_WORKSPACE, Workspace
+from ngsc.types import FloatArray
 
-FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 #: the 8 moves (di, dj) and their lengths in cells

@@ -67,8 +67,7 @@ from ngsc.errors import Error, InvalidParameterError
 from ngsc.geometry import OBSTACLE_RADIUS_M
 from ngsc.policy import STATE_DIM, check_states
 from ngsc.trajopt import Demonstration
-
-FloatArray = NDArray[np.float64]
+from ngsc.types import FloatArray
 
 FORMAT = "ngsc-policy-weights"
 FORMAT_VERSION = 1

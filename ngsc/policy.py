@@ -19,12 +19,11 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from ngsc.errors import InvalidParameterError, InvalidStateError
 from ngsc.geometry import OBSTACLE_RADIUS_M
-
-FloatArray = NDArray[np.float64]
+from ngsc.types import FloatArray
 
 STATE_DIM = 8
 ACTION_DIM = 4

@@ -1,23 +1,11 @@
-"""Autonomous pick-and-place rollouts and the success rule shared with the trials.
+"""Autonomous pick-and-place rollouts of a robot policy, under the task's rules.
 
-The success rule (`SuccessRule`, checked by `check_step` after every control
-step, in this order):
-
-1. **collision**: the gripper centre is closer than
-   ``min_obstacle_clearance_m`` (1 cm) to the obstacle surface -> failure;
-2. **left workspace**: the gripper centre is outside the workspace -> failure;
-3. **grasp** (pick phase): the gripper centre is within ``grasp_radius_m``
-   (2 cm) of the target object's centre -> the place phase starts, its goal
-   the place position;
-4. **placed** (place phase): the gripper centre is within
-   ``place_radius_m`` (2 cm) of the place position's centre -> success;
-5. **timeout**: ``timeout_s`` (60 s, both phases together) have elapsed
-   -> failure.
-
-The fingers' alignment at grasp is not part of the rule: the grasp trigger
-of the trials accepts a grasp near the object, and the yaw error at grasp
-(gripper yaw against the policy's approach direction) is reported by a
-rollout instead, so alignment can be measured without hiding a reach.
+A rollout ends at the first event of `ngsc.task.check_step` (collision,
+left workspace, placed, timeout), the rules the trials use too
+(`ngsc.task.TaskRules`). The fingers' alignment at grasp is not part of
+the rule: the yaw error at grasp (gripper yaw against the policy's
+approach direction) is reported by a rollout instead, so alignment can be
+measured without hiding a reach.
 
 Kinematics of an autonomous rollout (`RolloutParams`): at ``rate_hz``
 (30 Hz) the gripper moves ``speed_m_s / rate_hz`` along the policy's unit
@@ -30,85 +18,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.stats import binomtest
 
 from ngsc.errors import InvalidParameterError
-from ngsc.geometry import TABLE_WORKSPACE, Cylinder, Environment, Workspace, signed_distance
+from ngsc.geometry import Environment, signed_distance, wrap_angle
 from ngsc.policy import RobotPolicy, make_states
-
-FloatArray = NDArray[np.float64]
-
-
-class Phase(Enum):
-    """The task phase a trial or rollout is in."""
-
-    PICK = "pick"
-    PLACE = "place"
-
-
-class Event(Enum):
-    """What `check_step` reports after a control step."""
-
-    NONE = "none"
-    GRASP = "grasp"
-    SUCCESS = "success"
-    COLLISION = "collision"
-    LEFT_WORKSPACE = "left_workspace"
-    TIMEOUT = "timeout"
-
-    @property
-    def ends_trial(self) -> bool:
-        return self not in (Event.NONE, Event.GRASP)
-
-
-@dataclass(frozen=True)
-class SuccessRule:
-    """The success rule of trials and rollouts (module docstring); metres and seconds."""
-
-    grasp_radius_m: float = 0.02
-    place_radius_m: float = 0.02
-    min_obstacle_clearance_m: float = 0.01
-    timeout_s: float = 60.0
-    workspace: Workspace = TABLE_WORKSPACE
-
-    def __post_init__(self) -> None:
-        for name in ("grasp_radius_m", "place_radius_m", "timeout_s"):
-            if not getattr(self, name) > 0:
-                raise InvalidParameterError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.min_obstacle_clearance_m < 0:
-            raise InvalidParameterError(
-                f"min_obstacle_clearance_m must be >= 0, got {self.min_obstacle_clearance_m}"
-            )
-
-
-def check_step(
-    rule: SuccessRule,
-    phase: Phase,
-    position: FloatArray,
-    target: FloatArray,
-    place: FloatArray,
-    obstacle: Cylinder,
-    elapsed_s: float,
-) -> Event:
-    """The event at gripper ``position`` (2,) after ``elapsed_s`` of the trial.
-
-    ``target`` is the target object's centre, ``place`` the place position's.
-    """
-    if float(signed_distance(position, obstacle)) < rule.min_obstacle_clearance_m:
-        return Event.COLLISION
-    if not bool(rule.workspace.contains(position)):
-        return Event.LEFT_WORKSPACE
-    if phase is Phase.PICK and math.dist(position, target) <= rule.grasp_radius_m:
-        return Event.GRASP
-    if phase is Phase.PLACE and math.dist(position, place) <= rule.place_radius_m:
-        return Event.SUCCESS
-    if elapsed_s >= rule.timeout_s:
-        return Event.TIMEOUT
-    return Event.NONE
+from ngsc.task import Event, Phase, TaskRules, check_step
+from ngsc.types import FloatArray
 
 
 @dataclass(frozen=True)
@@ -118,7 +36,7 @@ class RolloutParams:
     rate_hz: float = 30.0
     speed_m_s: float = 0.1
     yaw_rate_rad_s: float = math.pi / 2
-    rule: SuccessRule = SuccessRule()
+    rule: TaskRules = TaskRules()
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "speed_m_s", "yaw_rate_rad_s"):
@@ -143,11 +61,6 @@ class RolloutResult:
     @property
     def success(self) -> bool:
         return self.event is Event.SUCCESS
-
-
-def _wrap(angle: FloatArray) -> FloatArray:
-    out: FloatArray = (angle + np.pi) % (2.0 * np.pi) - np.pi
-    return out
 
 
 def rollout_batch(
@@ -178,7 +91,7 @@ def rollout_batch(
         [float(signed_distance(p, e.obstacle)) for p, e in zip(pos, envs, strict=True)]
     )
     paths: list[list[FloatArray]] = [[p.copy()] for p in pos]
-    max_steps = math.ceil(rule.timeout_s * params.rate_hz)
+    max_steps = rule.max_steps(params.rate_hz)
     for k in range(1, max_steps + 1):
         live = [i for i in range(n) if events[i] is None]
         if not live:
@@ -193,7 +106,7 @@ def rollout_batch(
         v = np.where(norm[:, None] > 1e-9, v / np.maximum(norm, 1e-12)[:, None], 0.0)
         pos[live] = pos[live] + step_m * v
         target_yaw = np.arctan2(act[:, 3], act[:, 2])
-        yaw[live] = yaw[live] + np.clip(_wrap(target_yaw - yaw[live]), -max_turn, max_turn)
+        yaw[live] = yaw[live] + np.clip(wrap_angle(target_yaw - yaw[live]), -max_turn, max_turn)
         elapsed = k * dt
         for j, i in enumerate(live):
             paths[i].append(pos[i].copy())
@@ -203,7 +116,7 @@ def rollout_batch(
             )
             if ev is Event.GRASP:
                 phase[i] = Phase.PLACE
-                grasp_err[i] = abs(float(_wrap(np.array(target_yaw[j] - yaw[i]))))
+                grasp_err[i] = abs(float(wrap_angle(np.array(target_yaw[j] - yaw[i]))))
             elif ev.ends_trial:
                 events[i] = ev
                 durations[i] = elapsed

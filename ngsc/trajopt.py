@@ -64,7 +64,6 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from ngsc.errors import InvalidParameterError
@@ -77,8 +76,7 @@ from ngsc.geometry import (
     sample_environment,
     signed_distance,
 )
-
-FloatArray = NDArray[np.float64]
+from ngsc.types import FloatArray
 
 
 @dataclass(frozen=True)

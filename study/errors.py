@@ -49,3 +49,23 @@ class RunnerNotInstalledError(Error):
 
 class TrialAborted(Error):
     """Raised by a trial runner to end a trial as aborted; the message is the reason."""
+
+
+class DeviceError(Error):
+    """An input device is missing, not installed or cannot be opened."""
+
+
+class SceneError(Error):
+    """The simulator is not available or its window was closed."""
+
+
+class WindowClosedError(SceneError):
+    """The PyBullet window was closed (or the physics server went away)."""
+
+
+class ParticipantConfigError(Error, ValueError):
+    """A trait, a population entry or a view is invalid; the message names it and its value."""
+
+
+class DryRunError(Error):
+    """A dry-run that cannot start or finish (a database of another study, a participant stuck)."""

@@ -1,4 +1,4 @@
-"""Small synthetic study databases (the agreed schema, plain SQLAlchemy Core)."""
+"""Small synthetic study databases, with the platform's schema (`study.record.schema`)."""
 
 from collections.abc import Callable
 from pathlib import Path
@@ -34,13 +34,14 @@ def small_db(small_tables: Tables, make_db: Callable[[Tables, str], str]) -> str
 
 
 def drop_cell(tables: Tables, code: str, method: str) -> Tables:
-    """Return a copy of ``tables`` without any trial (or sample) of participant x method."""
+    """Return a copy of ``tables`` without any trial (sample, event) of participant x method."""
     pid = int(tables["participants"].set_index("code").at[code, "id"])
     trials = tables["trials"]
     gone = trials[(trials["participant_id"] == pid) & (trials["method"] == method)]["id"]
     out = dict(tables)
     out["trials"] = trials[~trials["id"].isin(gone)]
     out["samples"] = tables["samples"][~tables["samples"]["trial_id"].isin(gone)]
+    out["events"] = tables["events"][~tables["events"]["trial_id"].isin(gone)]
     return out
 
 

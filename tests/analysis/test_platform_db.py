@@ -11,11 +11,11 @@ import pytest
 
 from analysis.errors import AnalysisWarning
 from analysis.report import Exclusion, analyze
+from study.config import protocol
+from study.runtime import runner as runners
+from study.runtime import session
 from tests.analysis.conftest import files_under, report_links
-
-session = pytest.importorskip("study.session")
-protocol = pytest.importorskip("study.protocol")
-runners = pytest.importorskip("study.runner")
+from tests.study.conftest import run_scheduled
 
 PROTOCOL = Path(__file__).resolve().parents[2] / "protocols" / "ngsc_2020.toml"
 RUN = ("S01", "S02", "S03")
@@ -27,7 +27,7 @@ def test_analysis_of_a_platform_database(tmp_path: Path) -> None:
     session.init_study(db, protocol.load_protocol(PROTOCOL), simulated=True)
     runner = runners.load_runner("scripted")
     for code in RUN:
-        session.run_participant(db, code, runner)
+        run_scheduled(db, code, runner)
 
     with pytest.warns(AnalysisWarning) as caught:
         res = analyze(f"sqlite:///{db}", tmp_path / "report")
@@ -57,7 +57,7 @@ def test_analysis_of_a_platform_database(tmp_path: Path) -> None:
     for i in range(4, 17):
         assert f"participant S{i:02d}: no completed trial yet (--exclude-not-run)" in text
     # a participant part of the way through is not "not run": its empty cells still warn
-    session.run_participant(db, "S04", runner, max_trials=8)
+    run_scheduled(db, "S04", runner, max_trials=8)
     with pytest.warns(AnalysisWarning) as caught:
         res = analyze(f"sqlite:///{db}", tmp_path / "r4", exclude_not_run=True, figures=False)
     assert any("S04" in str(w.message) and "missing" in str(w.message) for w in caught)
@@ -72,7 +72,7 @@ def test_the_report_says_where_the_data_came_from(tmp_path: Path) -> None:
     pf = protocol.load_protocol(PROTOCOL)
     session.init_study(db, pf, simulated=True)
     runner = runners.load_runner("scripted")
-    session.run_participant(db, "S01", runner)
+    run_scheduled(db, "S01", runner)
     others = [Exclusion("participant", f"S{i:02d}", "not run yet") for i in range(2, 17)]
     with pytest.warns(AnalysisWarning):
         res = analyze(f"sqlite:///{db}", tmp_path / "r1", exclusions=others, figures=False)

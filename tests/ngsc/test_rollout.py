@@ -1,4 +1,4 @@
-"""Tests of the success rule and autonomous rollouts (ngsc.rollout, ngsc.evaluation)."""
+"""Tests of the rollout rule and autonomous rollouts (ngsc.task, ngsc.rollout, ngsc.evaluation)."""
 
 from __future__ import annotations
 
@@ -10,17 +10,10 @@ from ngsc.evaluation import held_out_environments, lwr_agreement
 from ngsc.geometry import STUDY_ENVIRONMENTS, make_obstacle
 from ngsc.network import load_default_policy
 from ngsc.policy import AnalyticExpert
-from ngsc.rollout import (
-    Event,
-    Phase,
-    RolloutParams,
-    SuccessRule,
-    check_step,
-    rollout_batch,
-    success_rate,
-)
+from ngsc.rollout import RolloutParams, rollout_batch, success_rate
+from ngsc.task import Event, Phase, TaskRules, check_step
 
-RULE = SuccessRule()
+RULE = TaskRules()
 OBSTACLE = make_obstacle(0.25, 0.25)
 TARGET = np.array([0.1, 0.4])
 PLACE = np.array([0.4, 0.1])
@@ -47,7 +40,7 @@ def test_success_rule(phase: Phase, position: list[float], elapsed: float, event
 
 def test_rule_parameters_are_checked() -> None:
     with pytest.raises(InvalidParameterError, match="timeout_s must be > 0, got 0"):
-        SuccessRule(timeout_s=0)
+        TaskRules(timeout_s=0)
     with pytest.raises(InvalidParameterError, match="speed_m_s must be > 0"):
         RolloutParams(speed_m_s=-1.0)
 
@@ -65,7 +58,7 @@ def test_a_policy_that_stands_still_times_out() -> None:
         def actions(self, states: np.ndarray) -> np.ndarray:
             return np.tile(np.array([0.0, 0.0, 1.0, 0.0]), (states.shape[0], 1))
 
-    params = RolloutParams(rule=SuccessRule(timeout_s=1.0))
+    params = RolloutParams(rule=TaskRules(timeout_s=1.0))
     (r,) = rollout_batch(Still(), [STUDY_ENVIRONMENTS["E1"]], params)
     assert r.event is Event.TIMEOUT and r.duration_s == pytest.approx(1.0)
 

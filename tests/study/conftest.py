@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from study.protocol import ProtocolFile, load_protocol
-from study.session import init_study
+from study.config.protocol import ProtocolFile, load_protocol
+from study.runtime.session import init_study, run_participant, scheduled_protocol_path
 
 REPO = Path(__file__).resolve().parents[2]
 PAPER_PROTOCOL = REPO / "protocols" / "ngsc_2020.toml"
@@ -47,3 +47,9 @@ def study_db(tmp_path: Path, paper_text: str) -> tuple[Path, Path]:
     db = tmp_path / "study.db"
     init_study(db, load_protocol(protocol))
     return db, protocol
+
+
+def run_scheduled(db, code, runner, **options):
+    """`run_participant` under the protocol ``code`` was scheduled from (as `study run`)."""
+    pf = load_protocol(scheduled_protocol_path(db, code))
+    return run_participant(db, code, runner, pf, **options)

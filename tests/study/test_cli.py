@@ -10,10 +10,10 @@ import pytest
 from typer.testing import CliRunner
 
 from study import errors
-from study import runner as runner_module
 from study.cli import app
-from study.runner import ScriptedRunner
-from study.schedule import build_schedule
+from study.design.schedule import build_schedule
+from study.runtime import runner as runner_module
+from study.runtime.scripted import ScriptedRunner
 from tests.study.conftest import PAPER_PROTOCOL, mutate
 
 cli = CliRunner()
@@ -308,7 +308,7 @@ def test_run_window_size_reaches_the_runner_and_bad_sizes_are_refused(
 
 
 def test_the_runner_opens_its_window_at_the_size_asked_for() -> None:
-    from study.teleop import make_runner
+    from study.runtime.teleop import make_runner
 
     runner = make_runner(device="scripted", window_px=(800, 500))
     runner.open()

@@ -11,20 +11,19 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 pygame = pytest.importorskip("pygame")
 
-from study.devices import (  # noqa: E402
+from study.config.protocol import load_protocol  # noqa: E402
+from study.devices.joystick import PygameJoystick  # noqa: E402
+from study.devices.keyboard import (  # noqa: E402
     B3G_RIGHT_ARROW,
     B3G_UP_ARROW,
     KEY_IS_DOWN,
     KEY_WAS_TRIGGERED,
     KeyboardDevice,
-    PygameJoystick,
-    apply_deadzone,
-    map_axes,
 )
-from study.protocol import Joystick, load_protocol  # noqa: E402
+from study.devices.mapping import JoystickMapping, apply_deadzone, map_axes  # noqa: E402
 from tests.study.conftest import PAPER_PROTOCOL  # noqa: E402
 
-MAPPING: Joystick = load_protocol(PAPER_PROTOCOL).protocol.joystick
+MAPPING: JoystickMapping = load_protocol(PAPER_PROTOCOL).protocol.joystick
 
 
 class FakeStick:
@@ -125,7 +124,7 @@ def test_replug_of_another_device_is_not_taken(monkeypatch: pytest.MonkeyPatch) 
 
 
 def test_no_joystick_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
-    from study.devices import DeviceError
+    from study.errors import DeviceError
 
     pygame.display.init()
     monkeypatch.setattr(pygame.joystick, "get_count", lambda: 0)

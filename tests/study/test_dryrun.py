@@ -15,12 +15,14 @@ import pytest
 from typer.testing import CliRunner
 
 from study.cli import app
-from study.dryrun import DryRunError, participant_traits, protocol_with_overrides
-from study.protocol import load_protocol
-from study.session import init_study
+from study.config.protocol import load_protocol
+from study.errors import DryRunError
+from study.runtime.dryrun import participant_traits, protocol_with_overrides
+from study.runtime.session import init_study
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "protocols" / "ngsc_2020.toml"
+PAPER_PF = load_protocol(PAPER)
 
 
 def rows(db: Path, sql: str) -> list[tuple]:
@@ -29,13 +31,15 @@ def rows(db: Path, sql: str) -> list[tuple]:
 
 
 def test_overrides_write_the_protocol_that_runs(tmp_path: Path) -> None:
-    pf = protocol_with_overrides(PAPER, tmp_path, participants=4, sets=1)
+    pf = protocol_with_overrides(PAPER_PF, tmp_path, participants=4, sets=1)
     assert pf.source_path == str(tmp_path / "protocol.toml")
     again = load_protocol(tmp_path / "protocol.toml")
     assert again.hash == pf.hash != load_protocol(PAPER).hash
     assert (pf.protocol.design.participants, pf.protocol.design.sets) == (4, 1)
     assert pf.protocol.controllers == load_protocol(PAPER).protocol.controllers
-    assert protocol_with_overrides(PAPER, tmp_path).hash == load_protocol(PAPER).hash
+    assert protocol_with_overrides(PAPER_PF, tmp_path) is PAPER_PF
+    # written once and recorded as read from there: no file read back below the CLI
+    assert pf.toml_text == (tmp_path / "protocol.toml").read_text()
 
 
 def test_traits_are_seeded_by_participant(tmp_path: Path) -> None:
@@ -46,16 +50,16 @@ def test_traits_are_seeded_by_participant(tmp_path: Path) -> None:
 
 
 def test_a_database_of_another_study_is_refused(tmp_path: Path) -> None:
-    from study.dryrun import dry_run
+    from study.runtime.dryrun import dry_run
 
     db = tmp_path / "real.db"
     init_study(db, load_protocol(PAPER))  # real participants P01..P16
     with pytest.raises(DryRunError, match="real participants"):
-        dry_run(PAPER, tmp_path / "out", db=str(db), analyze=False)
+        dry_run(PAPER_PF, tmp_path / "out", db=str(db), analyze=False)
     other = tmp_path / "other.db"
-    init_study(other, protocol_with_overrides(PAPER, tmp_path, participants=8), simulated=True)
+    init_study(other, protocol_with_overrides(PAPER_PF, tmp_path, participants=8), simulated=True)
     with pytest.raises(DryRunError, match="not this dry-run's"):
-        dry_run(PAPER, tmp_path / "out", db=str(other), participants=4, analyze=False)
+        dry_run(PAPER_PF, tmp_path / "out", db=str(other), participants=4, analyze=False)
 
 
 @pytest.mark.slow

@@ -19,10 +19,10 @@ import sys, time
 import numpy as np
 from PIL import ImageGrab
 import ngsc
-from study.devices import GoalSeeker, ScriptedDevice
-from study.runner import TrialRecorder
-from study.scene import Scene, SceneConfig
-from study.trial_loop import LoopConfig, run_trial
+from study.devices.scripted import GoalSeeker, ScriptedDevice
+from study.record.recorder import TrialRecorder
+from study.sim.scene import Scene, SceneConfig
+from study.runtime.trial_loop import LoopConfig, run_trial
 
 env = ngsc.STUDY_ENVIRONMENTS["E1"]
 scene = Scene(SceneConfig(gui=True, window_width_px=1024, window_height_px=640)).connect()
@@ -31,7 +31,8 @@ scene.show_text("caption", "Trial 5 of 48    Mode B", line=0)
 rec = TrialRecorder(None, 1)
 steps = []
 out = run_trial(scene, ScriptedDevice(GoalSeeker()), ngsc.make_controller("NG"), env, rec,
-                LoopConfig(timeout_s=0.5, realtime=False), on_step=steps.append)
+                LoopConfig(rules=ngsc.TaskRules(timeout_s=0.5), realtime=False),
+                on_step=steps.append)
 time.sleep(1.0)  # let the window draw its last frame
 ImageGrab.grab(xdisplay=sys.argv[2]).save(sys.argv[1])
 scene.disconnect()

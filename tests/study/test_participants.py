@@ -30,21 +30,18 @@ from ngsc.geometry import (
     make_place,
     signed_distance,
 )
-from study.devices import DeviceAction, Observation, ScriptedDevice, map_axes
-from study.participants import (
-    ParticipantConfigError,
-    ParticipantScript,
-    ParticipantTraits,
-    ParticipantView,
-    PopulationSpec,
-    SimulatedInput,
-    SimulatedParticipant,
-    TraitDistribution,
-)
-from study.protocol import Joystick, load_protocol
+from study.config.protocol import load_protocol
+from study.devices.base import DeviceAction, Observation
+from study.devices.mapping import JoystickMapping, map_axes
+from study.devices.scripted import ScriptedDevice
+from study.errors import ParticipantConfigError
+from study.participants.behaviour import SimulatedParticipant
+from study.participants.script import ParticipantScript
+from study.participants.traits import ParticipantTraits, PopulationSpec, TraitDistribution
+from study.participants.view import ParticipantView, SimulatedInput
 from tests.study.conftest import PAPER_PROTOCOL, REPO
 
-JOYSTICK: Joystick = load_protocol(PAPER_PROTOCOL).protocol.joystick
+JOYSTICK: JoystickMapping = load_protocol(PAPER_PROTOCOL).protocol.joystick
 RATE_HZ = 30.0
 GRASP_RADIUS_M = 0.02
 PLACE_RADIUS_M = 0.02
@@ -52,7 +49,7 @@ PLACE_RADIUS_M = 0.02
 PLAUSIBLE_DURATION_S = (5.0, 40.0)
 
 
-def stick_to_command(step: SimulatedInput, joystick: Joystick) -> np.ndarray:
+def stick_to_command(step: SimulatedInput, joystick: JoystickMapping) -> np.ndarray:
     """[vx, vy, wz] from the raw axes through the joystick's own mapping."""
     return map_axes(step.raw_axes(joystick), joystick)
 
@@ -286,15 +283,27 @@ def test_view_carries_nothing_of_the_robot() -> None:
         "max_speed_m_s",
         "max_yaw_rate_rad_s",
     }
-    tree = ast.parse((REPO / "study" / "participants.py").read_text(encoding="utf-8"))
     imported = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom) and node.module:
-            imported.add(node.module)
-        elif isinstance(node, ast.Import):
-            imported.update(a.name for a in node.names)
+    modules = sorted((REPO / "study" / "participants").glob("*.py"))
+    assert len(modules) >= 5  # the package and its four modules
+    for path in modules:
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                imported.add(node.module)
+            elif isinstance(node, ast.Import):
+                imported.update(a.name for a in node.names)
     assert imported.isdisjoint(
-        {"ngsc", "ngsc.controllers", "ngsc.policy", "ngsc.fisher", "ngsc.beliefs", "study.runner"}
+        {
+            "ngsc",
+            "ngsc.controllers",
+            "ngsc.policy",
+            "ngsc.fisher",
+            "ngsc.beliefs",
+            "study.runtime",
+            "study.runtime.runner",
+            "study.record.recorder",
+        }
     ), imported
 
 

@@ -22,13 +22,13 @@ import sqlalchemy
 from sqlalchemy import text
 from typer.testing import CliRunner
 
-from study import storage
 from study.cli import app
-from study.export import export_database
-from study.protocol import load_protocol
-from study.runner import ScriptedRunner
-from study.session import init_study, run_participant, study_status
-from tests.study.conftest import PAPER_PROTOCOL
+from study.config.protocol import load_protocol
+from study.record import database
+from study.record.export import export_database
+from study.runtime.scripted import ScriptedRunner
+from study.runtime.session import init_study, study_status
+from tests.study.conftest import PAPER_PROTOCOL, run_scheduled
 
 pytestmark = pytest.mark.slow
 
@@ -99,10 +99,10 @@ def test_a_study_runs_resumes_exports_and_analyses_on_postgresql(postgres, tmp_p
 
     # Ctrl-C during trial 3: stored as aborted with its reason, resumed, run again
     with pytest.raises(KeyboardInterrupt):
-        run_participant(url, "P01", ScriptedRunner(faults={3: ("interrupt", 40)}))
-    second = run_participant(url, "P01", ScriptedRunner())
+        run_scheduled(url, "P01", ScriptedRunner(faults={3: ("interrupt", 40)}))
+    second = run_scheduled(url, "P01", ScriptedRunner())
     assert (second.completed, second.remaining) == (50, 0)
-    engine = storage.open_engine(url)
+    engine = database.open_engine(url)
     try:
         with engine.connect() as conn:
             rows = conn.execute(
@@ -146,8 +146,8 @@ def test_a_study_runs_resumes_exports_and_analyses_on_postgresql(postgres, tmp_p
 def test_completed_and_aborted_rows_are_read_only_on_postgresql(postgres) -> None:
     url = postgres("readonly")
     init_study(url, load_protocol(PAPER_PROTOCOL))
-    run_participant(url, "P01", ScriptedRunner(), max_trials=1)
-    engine = storage.open_engine(url)
+    run_scheduled(url, "P01", ScriptedRunner(), max_trials=1)
+    engine = database.open_engine(url)
     try:
         with pytest.raises(sqlalchemy.exc.DBAPIError, match="read-only"), engine.begin() as conn:
             conn.execute(text("UPDATE trials SET outcome = 'timeout' WHERE status = 'completed'"))
@@ -163,7 +163,7 @@ def test_dry_run_into_an_empty_postgresql_database(postgres, tmp_path) -> None:
     result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "out"), "--workers", "2"])
     assert result.exit_code == 0, result.output
     assert "Table I" in result.output or "| DC" in result.output
-    engine = storage.open_engine(url)
+    engine = database.open_engine(url)
     try:
         with engine.connect() as conn:
             statuses = dict(

@@ -6,9 +6,11 @@ import pytest
 from typer.testing import CliRunner
 
 import ngsc
+from ngsc.task import TaskRules
 from study.cli import app
+from study.config.protocol import load_protocol
 from study.errors import ProtocolError
-from study.protocol import load_protocol
+from study.sim.scene import SceneConfig
 from tests.study.conftest import mutate
 
 
@@ -43,28 +45,28 @@ def test_missing_controller_tables_take_ngsc_defaults(paper_text, write_protocol
     assert pf.protocol.controllers.params().fisher == ngsc.FisherParams()
 
 
-def test_task_and_display_defaults_are_the_scene_and_trial_defaults(
+def test_task_and_display_defaults_are_the_task_core_and_scene_defaults(
     paper, paper_text, write_protocol
 ) -> None:
-    from ngsc.rollout import SuccessRule
-    from study.protocol import Display, Task
-    from study.scene import CameraConfig
+    from study.config.protocol import Task
+    from study.sim.camera import Camera
 
-    rule, cam = SuccessRule(), CameraConfig()
+    rule = TaskRules()
     assert (Task().grasp_radius_m, Task().place_radius_m) == (
         rule.grasp_radius_m,
         rule.place_radius_m,
     )
     assert Task().grasp_yaw_tolerance_rad is None
-    d = Display()
-    assert (d.camera_distance_m, d.camera_yaw_deg, d.camera_pitch_deg) == (
-        cam.distance_m,
-        cam.yaw_deg,
-        cam.pitch_deg,
-    )
-    assert tuple(d.camera_target_world_m) == cam.target_world_m
+    assert rule.grasp_yaw_tolerance_rad is None
+    # the rules every trial runs by: the [task] table with the timing's timeout
+    assert paper.task_rules == TaskRules(timeout_s=paper.protocol.timing.trial_timeout_s)
+    # one camera type: the protocol's [display] is the scene's camera
+    cam = Camera()
+    assert (cam.distance_m, cam.yaw_deg, cam.pitch_deg) == (0.9, -90.0, -68.0)
+    assert cam.target_world_m == [0.6, 0.0, 0.0]
+    assert SceneConfig().camera == cam
     # the paper's file writes the defaults out; without the tables they are the same
-    assert paper.protocol.task == Task() and paper.protocol.display == Display()
+    assert paper.protocol.task == Task() and paper.protocol.display == Camera()
     start, end = paper_text.index("[task]"), paper_text.index("[practice]")
     text = paper_text[:start] + paper_text[end:]
     start, end = text.index("[display]"), text.index("[controllers]")

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from ngsc import STUDY_ENVIRONMENTS
-from study.scene import DEFAULT_FRAME, Scene, SceneConfig
+from study.sim.ik import DEFAULT_FRAME
+from study.sim.scene import Scene, SceneConfig
 
 
 @pytest.fixture(scope="module")

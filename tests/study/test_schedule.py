@@ -11,15 +11,15 @@ from dataclasses import replace
 
 import pytest
 
-from study.errors import UnbalancedError
-from study.protocol import parse_protocol
-from study.schedule import (
+from study.config.protocol import parse_protocol
+from study.design.schedule import (
     ScheduleDesign,
     balanced_unit,
     build_schedule,
     verify_balance,
     williams_square,
 )
+from study.errors import UnbalancedError
 from tests.study.conftest import REPO
 
 
@@ -188,8 +188,8 @@ def test_schedule_is_deterministic_byte_for_byte(paper, tmp_path) -> None:
     first = build_schedule(paper.protocol).to_csv()
     assert build_schedule(paper.protocol).to_csv() == first
     code = (
-        "import sys; from study.protocol import load_protocol;"
-        " from study.schedule import build_schedule;"
+        "import sys; from study.config.protocol import load_protocol;"
+        " from study.design.schedule import build_schedule;"
         " sys.stdout.write(build_schedule(load_protocol(sys.argv[1]).protocol).to_csv())"
     )
     other = subprocess.run(
@@ -203,6 +203,6 @@ def test_schedule_is_deterministic_byte_for_byte(paper, tmp_path) -> None:
 
 
 def test_another_seed_gives_another_schedule(paper) -> None:
-    data = paper.protocol.model_dump(mode="json")
+    data = paper.protocol.model_dump(mode="json", by_alias=True)
     data["seed"] = 7
     assert build_schedule(parse_protocol(data)).to_csv() != build_schedule(paper.protocol).to_csv()

@@ -14,21 +14,21 @@ import pytest
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from study import storage
 from study.errors import (
     ParticipantIdError,
     ProtocolMismatchError,
     StorageError,
     TrialInProgressError,
 )
-from study.runner import ScriptedRunner
-from study.session import run_participant, study_status, validate_participant_code
-from study.storage import Participant, Trial
-from tests.study.conftest import REPO, mutate
+from study.record import database, schema
+from study.record.schema import Participant, Trial
+from study.runtime.scripted import ScriptedRunner
+from study.runtime.session import study_status, validate_participant_code
+from tests.study.conftest import REPO, mutate, run_scheduled
 
 
 def _trials(db, code="P01"):
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     with Session(engine) as s:
         pid = s.scalars(select(Participant.id).where(Participant.code == code)).one()
         rows = s.scalars(
@@ -74,7 +74,7 @@ def test_names_and_malformed_codes_are_refused(code) -> None:
 def test_a_participant_runs_every_trial_in_schedule_order(study_db) -> None:
     db, _ = study_db
     runner = ScriptedRunner()
-    summary = run_participant(db, "P01", runner)
+    summary = run_scheduled(db, "P01", runner)
     assert (summary.completed, summary.remaining, summary.stopped) == (52, 0, None)
     assert runner.log == list(range(1, 53)) and not runner.opened
     rows = _assert_complete(db)
@@ -86,12 +86,12 @@ def test_a_participant_runs_every_trial_in_schedule_order(study_db) -> None:
 @pytest.mark.parametrize("fault", ["abort", "disconnect", "error"])
 def test_an_aborted_trial_is_kept_and_runs_again(study_db, fault) -> None:
     db, _ = study_db
-    first = run_participant(db, "P01", ScriptedRunner(faults={6: (fault, 12)}))
+    first = run_scheduled(db, "P01", ScriptedRunner(faults={6: (fault, 12)}))
     assert first.completed == 5 and first.next_index == 6 and "trial 6 aborted" in first.stopped
     completed_before = {
         t.id: (t.ended_at, t.n_samples) for t in _trials(db) if t.status == "completed"
     }
-    second = run_participant(db, "P01", ScriptedRunner())
+    second = run_scheduled(db, "P01", ScriptedRunner())
     assert second.completed == 47 and second.remaining == 0
     rows = _assert_complete(db)
     aborted = [t for t in rows if t.status == "aborted"]
@@ -107,7 +107,7 @@ def test_an_aborted_trial_is_kept_and_runs_again(study_db, fault) -> None:
 
 def test_runner_errors_are_stored_with_a_traceback(study_db) -> None:
     db, _ = study_db
-    run_participant(db, "P01", ScriptedRunner(faults={2: ("error", 3)}))
+    run_scheduled(db, "P01", ScriptedRunner(faults={2: ("error", 3)}))
     (aborted,) = [t for t in _trials(db) if t.status == "aborted"]
     assert aborted.reason == "runner error: RuntimeError: scripted runner failure"
     with sqlite3.connect(db) as conn:
@@ -121,11 +121,11 @@ def test_ctrl_c_stores_the_attempt_as_aborted_and_resume_reruns_it(study_db) -> 
     db, _ = study_db
     runner = ScriptedRunner(faults={3: ("interrupt", 40)})
     with pytest.raises(KeyboardInterrupt):
-        run_participant(db, "P01", runner)
+        run_scheduled(db, "P01", runner)
     assert not runner.opened  # closed in finally
     (aborted,) = [t for t in _trials(db) if t.status == "aborted"]
     assert aborted.schedule_index == 3 and "Ctrl-C" in aborted.reason
-    summary = run_participant(db, "P01", ScriptedRunner(), max_trials=2)
+    summary = run_scheduled(db, "P01", ScriptedRunner(), max_trials=2)
     assert summary.completed == 2 and summary.next_index == 5
     assert [t.attempt for t in _trials(db) if t.schedule_index == 3] == [1, 2]
 
@@ -133,17 +133,17 @@ def test_ctrl_c_stores_the_attempt_as_aborted_and_resume_reruns_it(study_db) -> 
 def test_max_trials_is_a_break(study_db) -> None:
     db, _ = study_db
     runner = ScriptedRunner()
-    assert run_participant(db, "P01", runner, max_trials=4).next_index == 5
-    assert run_participant(db, "P01", runner, max_trials=4).next_index == 9
+    assert run_scheduled(db, "P01", runner, max_trials=4).next_index == 5
+    assert run_scheduled(db, "P01", runner, max_trials=4).next_index == 9
     assert runner.log == list(range(1, 9))
 
 
 KILLER = textwrap.dedent(
     """
     import sys
-    from study.runner import ScriptedRunner
-    from study.session import run_participant
-    run_participant(sys.argv[1], "P01", ScriptedRunner(faults={4: ("sigkill", 30)}))
+    from study.runtime.scripted import ScriptedRunner
+    from tests.study.conftest import run_scheduled
+    run_scheduled(sys.argv[1], "P01", ScriptedRunner(faults={4: ("sigkill", 30)}))
     """
 )
 
@@ -164,13 +164,13 @@ def test_sigkill_mid_trial_leaves_a_readable_database_and_resume_reruns(study_db
     status = study_status(db).participants[0]
     assert (status.code, status.running, status.next_index) == ("P01", 1, 4)
 
-    summary = run_participant(db, "P01", ScriptedRunner(), max_trials=1)
+    summary = run_scheduled(db, "P01", ScriptedRunner(), max_trials=1)
     assert summary.recovered == 1 and summary.completed == 1
     killed = [t for t in _trials(db) if t.schedule_index == 4]
     assert [(t.attempt, t.status) for t in killed] == [(1, "aborted"), (2, "completed")]
     assert killed[0].reason.startswith("process died")
 
-    run_participant(db, "P01", ScriptedRunner())
+    run_scheduled(db, "P01", ScriptedRunner())
     _assert_complete(db)
 
 
@@ -178,7 +178,7 @@ def test_a_trial_running_in_a_live_process_is_not_stolen(study_db) -> None:
     db, _ = study_db
     sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
-        engine = storage.open_engine(db)
+        engine = database.open_engine(db)
         trial = _trials(db)[0]
         with engine.begin() as conn:
             conn.execute(
@@ -187,8 +187,8 @@ def test_a_trial_running_in_a_live_process_is_not_stolen(study_db) -> None:
                 .values(status="running", host=socket.gethostname(), pid=sleeper.pid)
             )
         with pytest.raises(TrialInProgressError, match=f"process {sleeper.pid}"):
-            run_participant(db, "P01", ScriptedRunner())
-        summary = run_participant(db, "P01", ScriptedRunner(), max_trials=1, recover=True)
+            run_scheduled(db, "P01", ScriptedRunner())
+        summary = run_scheduled(db, "P01", ScriptedRunner(), max_trials=1, recover=True)
         assert summary.recovered == 1
     finally:
         sleeper.kill()
@@ -199,9 +199,9 @@ def test_a_changed_protocol_is_refused_unless_accepted(study_db) -> None:
     db, protocol = study_db
     protocol.write_text(mutate(protocol.read_text(), "alpha_max = 0.7", "alpha_max = 0.5"))
     with pytest.raises(ProtocolMismatchError, match="--accept-protocol-change"):
-        run_participant(db, "P01", ScriptedRunner())
+        run_scheduled(db, "P01", ScriptedRunner())
     assert {t.status for t in _trials(db)} == {"planned"}
-    run_participant(db, "P01", ScriptedRunner(), max_trials=1, accept_protocol_change=True)
+    run_scheduled(db, "P01", ScriptedRunner(), max_trials=1, accept_protocol_change=True)
     rows = _trials(db)
     with sqlite3.connect(db) as conn:
         hashes = [h for (h,) in conn.execute("SELECT hash FROM protocols")]
@@ -215,25 +215,25 @@ def test_a_changed_protocol_is_refused_unless_accepted(study_db) -> None:
 def test_unknown_participant_and_missing_database(study_db, tmp_path) -> None:
     db, _ = study_db
     with pytest.raises(StorageError, match=r"no participant 'P99'.*P01"):
-        run_participant(db, "P99", ScriptedRunner())
+        run_scheduled(db, "P99", ScriptedRunner())
     with pytest.raises(StorageError, match="no study database"):
-        run_participant(tmp_path / "nothing.db", "P01", ScriptedRunner())
+        run_scheduled(tmp_path / "nothing.db", "P01", ScriptedRunner())
 
 
 def test_own_pid_is_not_taken_for_alive(study_db) -> None:
     # A row left running by this very process (a runner crashed in-process before
     # the abort was written) is recoverable without --recover.
     db, _ = study_db
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     trial = _trials(db)[0]
-    storage.mark_running(
+    database.mark_running(
         engine,
         trial.id,
         runner="scripted",
         protocol_hash="x" * 0 or _hash(db),
-        started_at=storage.utcnow(),
+        started_at=schema.utcnow(),
     )
-    assert storage.recover_running(engine) == [trial.id]
+    assert database.recover_running(engine) == [trial.id]
     assert os.getpid() == _trials(db)[0].pid
 
 
@@ -243,8 +243,8 @@ def _hash(db):
 
 
 def test_the_protocol_task_and_display_reach_the_runner(tmp_path, paper_text) -> None:
-    from study.protocol import load_protocol
-    from study.session import init_study
+    from study.config.protocol import load_protocol
+    from study.runtime.session import init_study
 
     text = mutate(paper_text, "grasp_radius_m = 0.02", "grasp_radius_m = 0.03")
     text = mutate(text, "camera_distance_m = 0.9", "camera_distance_m = 0.75")
@@ -259,6 +259,9 @@ def test_the_protocol_task_and_display_reach_the_runner(tmp_path, paper_text) ->
             specs.append(spec)
             return super().run(spec, recorder)
 
-    run_participant(db, "P01", Recording(), max_trials=1)
-    assert specs[0].task.grasp_radius_m == 0.03
-    assert specs[0].display.camera_distance_m == 0.75
+    run_scheduled(db, "P01", Recording(), max_trials=1)
+    assert specs[0].rules.grasp_radius_m == 0.03
+    assert specs[0].rules.timeout_s == 60.0
+    assert specs[0].camera.distance_m == 0.75
+    # "Practice 1 of 4": the position among the trials of its kind, from the session
+    assert specs[0].practice and specs[0].position == (1, 4)

@@ -10,10 +10,10 @@ import sqlalchemy
 from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
-from study import storage
 from study.errors import SchemaVersionError, StorageError
-from study.runner import TrialOutcome, TrialRecorder
-from study.storage import Trial
+from study.record import database, schema
+from study.record.recorder import TrialOutcome, TrialRecorder
+from study.record.schema import Trial
 
 
 def _first_trial(engine) -> Trial:
@@ -41,14 +41,14 @@ def _sample(rec: TrialRecorder, step: int, phase: str = "pick") -> None:
 
 def test_sqlite_pragmas_and_schema_version(study_db) -> None:
     db, _ = study_db
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     with engine.connect() as conn:
         assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
         version = conn.execute(
-            select(storage.Meta.value).where(storage.Meta.key == "schema_version")
+            select(schema.Meta.value).where(schema.Meta.key == "schema_version")
         ).scalar()
-        assert version == str(storage.SCHEMA_VERSION)
+        assert version == str(schema.SCHEMA_VERSION)
         names = {r[0] for r in conn.exec_driver_sql("SELECT name FROM sqlite_master")}
     assert {"meta", "studies", "protocols", "environments", "participants", "trials"} <= names
     assert {"samples", "events"} <= names
@@ -59,26 +59,26 @@ def test_other_schema_version_is_refused(study_db) -> None:
     with sqlite3.connect(db) as conn:
         conn.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
     with pytest.raises(SchemaVersionError, match=r"schema version 99.*reads version 1"):
-        storage.open_engine(db)
+        database.open_engine(db)
 
 
 def test_missing_and_foreign_databases_are_refused(tmp_path) -> None:
     with pytest.raises(StorageError, match="no study database"):
-        storage.open_engine(tmp_path / "missing.db")
+        database.open_engine(tmp_path / "missing.db")
     other = tmp_path / "other.db"
     with sqlite3.connect(other) as conn:
         conn.execute("CREATE TABLE things (x)")
     with pytest.raises(StorageError, match="not a study database"):
-        storage.open_engine(other)
+        database.open_engine(other)
     with pytest.raises(StorageError, match="not empty"):
-        storage.create_schema(storage.make_engine(other))
+        database.create_schema(database.make_engine(other))
 
 
 def test_environments_table_draws_the_scene(study_db, paper) -> None:
     db, _ = study_db
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     with engine.connect() as conn:
-        query = select(storage.EnvironmentRecord.name, storage.EnvironmentRecord.spec)
+        query = select(schema.EnvironmentRecord.name, schema.EnvironmentRecord.spec)
         rows = {name: spec for name, spec in conn.execute(query)}
     assert set(rows) == {"E1", "E2", "E3", "E4", "practice"}
     e1 = json.loads(rows["E1"])
@@ -90,14 +90,14 @@ def test_environments_table_draws_the_scene(study_db, paper) -> None:
 
 def test_finished_attempt_commits_samples_events_outcome_together(study_db) -> None:
     db, _ = study_db
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     trial = _first_trial(engine)
-    storage.mark_running(
+    database.mark_running(
         engine,
         trial.id,
         runner="test",
         protocol_hash=trial.participant_id and _hash(engine),
-        started_at=storage.utcnow(),
+        started_at=schema.utcnow(),
     )
     rec = TrialRecorder(engine, trial.id)
     for step in range(50):
@@ -113,7 +113,7 @@ def test_finished_attempt_commits_samples_events_outcome_together(study_db) -> N
             50,
         )
         assert done.duration_s == 1.5 and done.ended_at is not None
-        samples = s.scalars(select(storage.Sample).where(storage.Sample.trial_id == trial.id)).all()
+        samples = s.scalars(select(schema.Sample).where(schema.Sample.trial_id == trial.id)).all()
         assert [x.step for x in samples] == list(range(50))
         assert json.loads(samples[0].beliefs) == [0.7, 0.3]
         assert samples[0].loop_period_s is None and samples[1].loop_period_s == pytest.approx(
@@ -126,28 +126,28 @@ def test_finished_attempt_commits_samples_events_outcome_together(study_db) -> N
 
 def _hash(engine) -> str:
     with Session(engine) as s:
-        return storage.get_study(s).protocol_hash
+        return database.get_study(s).protocol_hash
 
 
 def test_completed_and_aborted_rows_are_read_only(study_db) -> None:
     db, _ = study_db
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     trial = _first_trial(engine)
-    storage.mark_running(
-        engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=storage.utcnow()
+    database.mark_running(
+        engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=schema.utcnow()
     )
     TrialRecorder(engine, trial.id).finish(TrialOutcome("timeout", None))
     with pytest.raises(sqlalchemy.exc.IntegrityError, match="read-only"), engine.begin() as conn:
         conn.execute(text("UPDATE trials SET outcome = 'success' WHERE id = :i"), {"i": trial.id})
     with pytest.raises(StorageError, match="not planned"):
-        storage.mark_running(
-            engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=storage.utcnow()
+        database.mark_running(
+            engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=schema.utcnow()
         )
 
 
 def test_only_one_live_attempt_per_scheduled_trial(study_db) -> None:
     db, _ = study_db
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     trial = _first_trial(engine)
     with pytest.raises(sqlalchemy.exc.IntegrityError), engine.begin() as conn:
         conn.execute(
@@ -164,10 +164,10 @@ def test_only_one_live_attempt_per_scheduled_trial(study_db) -> None:
 
 def test_aborted_attempt_keeps_its_samples_and_plans_the_next(study_db) -> None:
     db, _ = study_db
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     trial = _first_trial(engine)
-    storage.mark_running(
-        engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=storage.utcnow()
+    database.mark_running(
+        engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=schema.utcnow()
     )
     rec = TrialRecorder(engine, trial.id)
     for step in range(5):
@@ -177,18 +177,16 @@ def test_aborted_attempt_keeps_its_samples_and_plans_the_next(study_db) -> None:
         old, new = s.get(Trial, trial.id), s.get(Trial, new_id)
         assert (old.status, old.reason, old.n_samples) == ("aborted", "joystick disconnected", 5)
         assert (new.status, new.attempt, new.schedule_index) == ("planned", 2, old.schedule_index)
-        kinds = s.scalars(
-            select(storage.Event.kind).where(storage.Event.trial_id == trial.id)
-        ).all()
+        kinds = s.scalars(select(schema.Event.kind).where(schema.Event.trial_id == trial.id)).all()
         assert kinds == ["abort"]
 
 
 def test_a_failing_write_changes_nothing_and_rescues_the_buffer(study_db, tmp_path) -> None:
     db, _ = study_db
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     trial = _first_trial(engine)
-    storage.mark_running(
-        engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=storage.utcnow()
+    database.mark_running(
+        engine, trial.id, runner="t", protocol_hash=_hash(engine), started_at=schema.utcnow()
     )
     rec = TrialRecorder(engine, trial.id, rescue_dir=tmp_path / "rescue")
     for step in range(10):
@@ -198,7 +196,7 @@ def test_a_failing_write_changes_nothing_and_rescues_the_buffer(study_db, tmp_pa
         rec.finish(TrialOutcome("success", 1.0))
     with Session(engine) as s:
         assert s.get(Trial, trial.id).status == "running"
-        n = s.scalar(select(sqlalchemy.func.count()).select_from(storage.Sample))
+        n = s.scalar(select(sqlalchemy.func.count()).select_from(schema.Sample))
         assert n == 0
     (saved,) = (tmp_path / "rescue").iterdir()
     payload = json.loads(saved.read_text())
@@ -216,7 +214,7 @@ def test_a_failing_write_changes_nothing_and_rescues_the_buffer(study_db, tmp_pa
 )
 def test_bad_samples_are_refused_when_recorded(study_db, field, value, match) -> None:
     db, _ = study_db
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     rec = TrialRecorder(engine, _first_trial(engine).id)
     good = dict(
         t_s=0.0,
@@ -243,14 +241,14 @@ def test_bad_samples_are_refused_when_recorded(study_db, field, value, match) ->
 def test_the_generic_sqlalchemy_path_writes_the_same_rows(study_db, monkeypatch) -> None:
     # PostgreSQL and other databases take the SQLAlchemy Core path; check it here on SQLite.
     db, _ = study_db
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     with Session(engine) as s:
         first, second = s.scalars(select(Trial.id).order_by(Trial.id).limit(2)).all()
     written = {}
     for trial_id, fast in ((first, True), (second, False)):
-        monkeypatch.setattr(storage, "_driver_executemany", lambda _conn, fast=fast: fast)
-        storage.mark_running(
-            engine, trial_id, runner="t", protocol_hash=_hash(engine), started_at=storage.utcnow()
+        monkeypatch.setattr(database, "_driver_executemany", lambda _conn, fast=fast: fast)
+        database.mark_running(
+            engine, trial_id, runner="t", protocol_hash=_hash(engine), started_at=schema.utcnow()
         )
         rec = TrialRecorder(engine, trial_id)
         for step in range(20):
@@ -258,7 +256,7 @@ def test_the_generic_sqlalchemy_path_writes_the_same_rows(study_db, monkeypatch)
         rec.finish(TrialOutcome("success", 0.5))
         with engine.connect() as conn:
             rows = conn.execute(
-                select(storage.Sample.__table__).where(storage.Sample.trial_id == trial_id)
+                select(schema.Sample.__table__).where(schema.Sample.trial_id == trial_id)
             ).all()
         written[fast] = [tuple(r)[1:] for r in rows]
     assert written[True] == written[False] and len(written[True]) == 20

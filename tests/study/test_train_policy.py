@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from ngsc.network import load_policy
-from study import policy_figures, train_policy
+from study.cli import policy_figures, train_policy
 
 QUICK = [
     "--seed",

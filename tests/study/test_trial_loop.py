@@ -12,17 +12,22 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 import ngsc
-from study import storage
-from study.devices import DeviceAction, GoalSeeker, Observation, ScriptedDevice
+from ngsc.task import TaskRules
+from study.config.protocol import load_protocol, parse_protocol_text
+from study.devices.base import DeviceAction, Observation
+from study.devices.scripted import GoalSeeker, ScriptedDevice
 from study.errors import TrialAborted
-from study.protocol import load_protocol
-from study.runner import TrialRecorder, TrialSpec
-from study.scene import Scene, SceneConfig
-from study.session import init_study, run_participant
-from study.teleop import PyBulletRunner, make_policy, make_runner, trial_caption
-from study.trial_loop import LoopConfig, run_trial
+from study.record import database, schema
+from study.record.recorder import TrialRecorder
+from study.runtime.runner import TrialSpec
+from study.runtime.session import init_study
+from study.runtime.teleop import PyBulletRunner, make_policy, make_runner, trial_caption
+from study.runtime.trial_loop import LoopConfig, run_trial
+from study.sim.scene import Scene, SceneConfig
 
 REPO = Path(__file__).resolve().parents[2]
+from tests.study.conftest import run_scheduled  # noqa: E402
+
 PAPER = load_protocol(REPO / "protocols" / "ngsc_2020.toml")
 
 
@@ -33,7 +38,7 @@ class MemoryRecorder(TrialRecorder):
         super().__init__(None, 1)
 
     def rows(self) -> list[dict]:
-        return [dict(zip(storage.SAMPLE_COLUMNS, r, strict=True)) for r in self.samples]
+        return [dict(zip(schema.SAMPLE_COLUMN_NAMES, r, strict=True)) for r in self.samples]
 
 
 @pytest.fixture(scope="module")
@@ -61,9 +66,10 @@ def _spec(method: str, env: ngsc.Environment) -> TrialSpec:
         robot_policy="analytic",
         controller_seed=3,
         control_rate_hz=p.timing.control_rate_hz,
-        timeout_s=p.timing.trial_timeout_s,
         joystick=p.joystick,
         protocol_hash=PAPER.hash,
+        rules=PAPER.task_rules,
+        camera=p.display,
     )
 
 
@@ -123,7 +129,7 @@ def _loop(scene: Scene, script, timeout_s: float = 2.0, unplugged=()) -> tuple:
         ngsc.make_controller("DC"),
         env,
         rec,
-        LoopConfig(rate_hz=30.0, timeout_s=timeout_s, realtime=False),
+        LoopConfig(rate_hz=30.0, rules=TaskRules(timeout_s=timeout_s), realtime=False),
     )
     return out, rec
 
@@ -223,11 +229,11 @@ def test_closed_window_is_an_abort_with_a_reason(tmp_path: Path) -> None:
 def test_session_with_the_pybullet_runner_stores_samples_and_events(tmp_path: Path) -> None:
     db = tmp_path / "s.db"
     init_study(db, PAPER)
-    summary = run_participant(db, "P01", make_runner(device="scripted"), max_trials=5)
+    summary = run_scheduled(db, "P01", make_runner(device="scripted"), max_trials=5)
     assert summary.completed == 5
-    engine = storage.open_engine(db)
+    engine = database.open_engine(db)
     with Session(engine) as session:
-        trials = session.scalars(select(storage.Trial).order_by(storage.Trial.schedule_index)).all()
+        trials = session.scalars(select(schema.Trial).order_by(schema.Trial.schedule_index)).all()
         done = [t for t in trials if t.status == "completed"]
         assert [t.practice for t in done] == [True] * 4 + [False]
         assert all(t.outcome == "success" and t.runner == "pybullet-scripted" for t in done)
@@ -259,14 +265,14 @@ def test_caption_never_shows_the_method() -> None:
     assert text == "Trial 1 of 48" and "NG" not in text + spec.method_label
 
 
-def test_the_runner_takes_the_task_rule_and_camera_from_the_protocol(
+def test_the_runner_takes_the_task_rules_and_camera_from_the_spec(
     scene: Scene, monkeypatch
 ) -> None:
     import dataclasses
 
-    import study.teleop as teleop
-    from study.protocol import Display, Task
-    from study.runner import TrialOutcome
+    import study.runtime.teleop as teleop
+    from study.record.recorder import TrialOutcome
+    from study.sim.camera import Camera
 
     seen: dict = {}
 
@@ -276,40 +282,43 @@ def test_the_runner_takes_the_task_rule_and_camera_from_the_protocol(
         return TrialOutcome("timeout", None)
 
     monkeypatch.setattr(teleop, "run_trial", fake_run_trial)
-    task = Task(grasp_radius_m=0.015, place_radius_m=0.025, grasp_yaw_tolerance_rad=0.4)
-    display = Display(
-        camera_distance_m=0.7,
-        camera_yaw_deg=-80.0,
-        camera_pitch_deg=-75.0,
-        camera_target_world_m=[0.5, 0.1, 0.05],
+    # the protocol's [task] and [display] tables become the spec's rules and camera
+    text = PAPER.toml_text.replace(
+        "grasp_radius_m = 0.02\nplace_radius_m = 0.02",
+        "grasp_radius_m = 0.015\nplace_radius_m = 0.025\ngrasp_yaw_tolerance_rad = 0.4",
+    ).replace("camera_distance_m = 0.9", "camera_distance_m = 0.7")
+    text = text.replace("camera_yaw_deg = -90.0", "camera_yaw_deg = -80.0")
+    text = text.replace("camera_pitch_deg = -68.0", "camera_pitch_deg = -75.0")
+    text = text.replace(
+        "camera_target_world_m = [0.6, 0.0, 0.0]", "camera_target_world_m = [0.5, 0.1, 0.05]"
     )
+    pf = parse_protocol_text(text, "/tmp/changed.toml")
     spec = dataclasses.replace(
-        _spec("DC", ngsc.STUDY_ENVIRONMENTS["E2"]), task=task, display=display
+        _spec("DC", ngsc.STUDY_ENVIRONMENTS["E2"]), rules=pf.task_rules, camera=pf.protocol.display
     )
     runner = PyBulletRunner(device_kind="scripted", gui=False)
     runner.scene = scene
     runner.run(spec, MemoryRecorder())
     config = seen["config"]
-    assert (config.rule.grasp_radius_m, config.rule.place_radius_m) == (0.015, 0.025)
-    assert config.grasp_yaw_tolerance_rad == 0.4
+    assert (config.rules.grasp_radius_m, config.rules.place_radius_m) == (0.015, 0.025)
+    assert config.rules.grasp_yaw_tolerance_rad == 0.4
+    assert config.rules.timeout_s == PAPER.protocol.timing.trial_timeout_s
     cam = seen["camera"]
+    assert isinstance(cam, Camera)
     assert (cam.distance_m, cam.yaw_deg, cam.pitch_deg) == (0.7, -80.0, -75.0)
-    assert cam.target_world_m == (0.5, 0.1, 0.05)
+    assert cam.target_world_m == [0.5, 0.1, 0.05]
     # the runner's own tolerance, when given, overrides the protocol's
     runner.grasp_yaw_tolerance_rad = 0.2
     runner.run(spec, MemoryRecorder())
-    assert seen["config"].grasp_yaw_tolerance_rad == 0.2
+    assert seen["config"].rules.grasp_yaw_tolerance_rad == 0.2
 
 
 def test_a_grasp_radius_from_the_protocol_refuses_a_trigger_outside_it(scene: Scene) -> None:
     import dataclasses
 
-    from study.protocol import Task
-
     spec = dataclasses.replace(
         _spec("DC", ngsc.STUDY_ENVIRONMENTS["E1"]),
-        task=Task(grasp_radius_m=0.001),
-        timeout_s=8.0,
+        rules=TaskRules(grasp_radius_m=0.001, timeout_s=8.0),
     )
     runner = PyBulletRunner(device_kind="scripted", gui=False)
     runner.scene = scene
@@ -324,7 +333,7 @@ def test_a_grasp_radius_from_the_protocol_refuses_a_trigger_outside_it(scene: Sc
 
 def test_the_start_screen_names_the_devices_own_trigger() -> None:
     """A keyboard pilot is told to press space, a joystick user to pull the trigger."""
-    from study.devices import KEY_WAS_TRIGGERED, KeyboardDevice
+    from study.devices.keyboard import KEY_WAS_TRIGGERED, KeyboardDevice
 
     class StubScene:
         def __init__(self) -> None:
@@ -347,6 +356,6 @@ def test_the_start_screen_names_the_devices_own_trigger() -> None:
     runner._start_screen(stub, device, _spec("DC", ngsc.STUDY_ENVIRONMENTS["E1"]))
     assert "Press space to start." in stub.texts
     assert "Pull the trigger to start." not in stub.texts
-    from study.devices import PygameJoystick
+    from study.devices.joystick import PygameJoystick
 
     assert PygameJoystick.start_prompt == "Pull the trigger to start."

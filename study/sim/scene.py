@@ -14,20 +14,14 @@ forward kinematics, so an IK miss shows in the data. Grasping attaches
 an object to the gripper (it follows the hand), releasing puts it down
 where the gripper is.
 
-IK is analytic (`panda_ik`): with the hand pointing straight down and
-joints 3 and 5 at zero, the arm lies in the vertical plane through its
-base axis, joint 1 is the target's azimuth, joints 2, 4 and 6 solve a
-planar two-link problem and joint 7 sets the yaw. It is exact where the
-pose is reachable, costs microseconds, has no local minima and does not
-depend on the previous joints (PyBullet's iterative IK, seeded from the
-current joints, wandered off the joint limits and missed by centimetres
-after larger jumps). Where a pose is out of reach the joints are clamped
-to their limits and the miss is what forward kinematics reports.
+IK is analytic (`study.sim.ik.panda_ik`): exact where the pose is
+reachable, microseconds per step; an unreachable pose shows as a miss in
+the pose forward kinematics reports.
 
 Example::
 
     from ngsc import STUDY_ENVIRONMENTS
-    from study.scene import Scene, SceneConfig
+    from study.sim.scene import Scene, SceneConfig
 
     with Scene(SceneConfig(gui=False)) as scene:
         scene.set_environment(STUDY_ENVIRONMENTS["E1"])
@@ -45,18 +39,22 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ngsc.geometry import Cylinder, Environment
-from study.errors import Error
+from ngsc.geometry import Cylinder, Environment, wrap_angle
+from ngsc.types import FloatArray
+from study.errors import SceneError, WindowClosedError
+from study.sim.camera import CAMERA_FOV_DEG, Camera
+from study.sim.ik import (
+    ARM_JOINTS,
+    DEFAULT_FRAME,
+    FINGER_CLOSED_M,
+    FINGER_JOINTS,
+    FINGER_OPEN_M,
+    GRASP_LINK,
+    TableFrame,
+    panda_ik,
+)
 
-FloatArray = NDArray[np.float64]
-
-
-class SceneError(Error):
-    """The simulator is not available or its window was closed."""
-
-
-class WindowClosedError(SceneError):
-    """The PyBullet window was closed (or the physics server went away)."""
+_ARM_JOINT_LIST = list(ARM_JOINTS)
 
 
 def import_pybullet() -> tuple[ModuleType, ModuleType]:
@@ -69,112 +67,7 @@ def import_pybullet() -> tuple[ModuleType, ModuleType]:
     return pybullet, pybullet_data
 
 
-# --- frames --------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TableFrame:
-    """Where the table frame's workspace lies in the world frame (metres, radians).
-
-    World: the Panda's base at the origin, x ahead of it, y to its left, z
-    up, the table top at z = 0. Table y (away from the robot) is world x;
-    table x is world -y, to the right of someone behind the robot looking
-    ahead (the camera's view), so both frames are right-handed and the
-    participant's view is not mirrored. The workspace's near edge is
-    ``near_edge_m`` ahead of the base, centred on it.
-    """
-
-    #: world x of the workspace's near edge (table y = 0)
-    near_edge_m: float = 0.268
-    #: width of the workspace along table x, to centre it on the base
-    width_m: float = 0.5
-    #: height of the grasp point (between the finger tips) above the table
-    gripper_height_m: float = 0.12
-
-    def to_world(self, x_m: float, y_m: float) -> tuple[float, float]:
-        return (self.near_edge_m + y_m, self.width_m / 2 - x_m)
-
-    def to_table(self, wx_m: float, wy_m: float) -> tuple[float, float]:
-        return (self.width_m / 2 - wy_m, wx_m - self.near_edge_m)
-
-    @staticmethod
-    def yaw_to_world(yaw_rad: float) -> float:
-        return yaw_rad - math.pi / 2
-
-    @staticmethod
-    def yaw_to_table(world_yaw_rad: float) -> float:
-        return world_yaw_rad + math.pi / 2
-
-
-# The far corners are the reach limit (~0.807 m from the base axis for a
-# downward hand at this height) and the near edge the elbow's limit (joint 4
-# at -pi); 0.268 m fits the 50 cm square between the two.
-DEFAULT_FRAME = TableFrame()
-
-
-# --- analytic IK of the Panda with the hand pointing down ------------------------------------
-
-# Geometry of franka_panda/panda.urdf (pybullet_data), in metres.
-_SHOULDER_M = 0.333
-_UPPER = (0.0825, 0.316)  # joint 2 -> joint 4, (forward, up) at zero pose
-_FORE = (-0.0825, 0.384)  # joint 4 -> joint 6
-_FLANGE_OFFSET_M = 0.088  # joint 6 -> joint 7 axis, forward
-_HAND_DROP_M = 0.107 + 0.105  # joint 7 -> flange -> grasp target, down
-_L1 = math.hypot(*_UPPER)
-_L2 = math.hypot(*_FORE)
-_A1 = math.atan2(*_UPPER)
-_A2 = math.atan2(*_FORE)
-#: joint limits of the 7 arm joints (URDF)
-JOINT_LOWER = np.array([-2.9671, -1.8326, -2.9671, -3.1416, -2.9671, -0.0873, -2.9671])
-JOINT_UPPER = np.array([2.9671, 1.8326, 2.9671, 0.0, 2.9671, 3.8223, 2.9671])
-_LOWER = JOINT_LOWER.tolist()
-_UPPER = JOINT_UPPER.tolist()
-_Q7_LOWER, _Q7_UPPER = _LOWER[6], _UPPER[6]
-ARM_JOINTS = tuple(range(7))
-_ARM_JOINT_LIST = list(ARM_JOINTS)
-FINGER_JOINTS = (9, 10)
-GRASP_LINK = 11  # panda_grasptarget
-FINGER_OPEN_M = 0.04
-FINGER_CLOSED_M = 0.021
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def panda_ik(
-    wx_m: float, wy_m: float, wz_m: float, world_yaw_rad: float, q7_now: float
-) -> FloatArray:
-    """The 7 arm joints that put the grasp point at (wx, wy, wz) pointing down, yaw ``world_yaw``.
-
-    Joints 3 and 5 are zero; the rest is closed form (module docstring). The
-    gripper is symmetric under a half turn, so joint 7 takes whichever of
-    ``yaw`` and ``yaw + pi`` keeps it inside its limits nearer to
-    ``q7_now`` (a twist past the limit flips the hand, which looks the same).
-    Unreachable poses give joints clamped to their limits.
-    """
-    r = math.hypot(wx_m, wy_m)
-    q1 = math.atan2(wy_m, wx_m)
-    wr = r - _FLANGE_OFFSET_M
-    wh = wz_m + _HAND_DROP_M - _SHOULDER_M
-    c = (wr * wr + wh * wh - _L1 * _L1 - _L2 * _L2) / (2.0 * _L1 * _L2)
-    d = math.acos(min(1.0, max(-1.0, c)))
-    lean1 = math.atan2(wr, wh) - math.atan2(_L2 * math.sin(d), _L1 + _L2 * math.cos(d))
-    q2 = lean1 - _A1
-    q4 = _A2 - _A1 - d
-    q6 = q2 - q4
-    # hand yaw = q1 - q7 + pi/4 (the hand is mounted at -pi/4 on the flange)
-    base = _wrap(q1 + math.pi / 4 - world_yaw_rad)
-    candidates = [base + k * math.pi for k in (-2, -1, 0, 1, 2)]
-    inside = [q for q in candidates if _Q7_LOWER <= q <= _Q7_UPPER]
-    q7 = min(inside, key=lambda q: abs(q - q7_now))
-    # Clipped on Python floats: this runs every control step, and numpy's
-    # per-call overhead on seven numbers is most of the function's cost.
-    q = [q1, q2, 0.0, q4, 0.0, q6, q7]
-    return np.array([min(max(v, lo), hi) for v, lo, hi in zip(q, _LOWER, _UPPER, strict=True)])
-
-
-# --- colours and the camera ---------------------------------------------------------------
+# --- colours ---------------------------------------------------------------
 
 RED = (0.85, 0.08, 0.08, 1.0)
 BLUE = (0.10, 0.25, 0.90, 1.0)
@@ -186,29 +79,12 @@ WORKSPACE = (0.80, 0.80, 0.78, 1.0)
 
 
 @dataclass(frozen=True)
-class CameraConfig:
-    """The participant's fixed perspective view: behind and above the robot, looking ahead.
-
-    The paper gave its participants "a perspective view of the robot's
-    workspace ... to simulate a teleoperation scenario with limited camera
-    view": a low oblique view over the robot, so depth along the view
-    direction is hard to judge, unlike a top-down map.
-    """
-
-    distance_m: float = 0.9
-    yaw_deg: float = -90.0
-    pitch_deg: float = -68.0
-    target_world_m: tuple[float, float, float] = (0.6, 0.0, 0.0)
-    fov_deg: float = 60.0
-
-
-@dataclass(frozen=True)
 class SceneConfig:
     """The scene: window or headless, the table frame, the camera, the window size."""
 
     gui: bool = False
     frame: TableFrame = DEFAULT_FRAME
-    camera: CameraConfig = CameraConfig()
+    camera: Camera = Camera()
     window_width_px: int = 1280
     window_height_px: int = 800
 
@@ -405,7 +281,7 @@ class Scene:
         (gx, gy, gz), quat = state[4], state[5]
         m = p.getMatrixFromQuaternion(quat)
         fk_yaw = f.yaw_to_table(math.atan2(m[3], m[0]))
-        diff = (fk_yaw - yaw_rad + math.pi / 2) % math.pi - math.pi / 2
+        diff = wrap_angle(fk_yaw - yaw_rad, math.pi)
         tx, ty = f.to_table(gx, gy)
         if self.held is not None:
             self._place_object(self.held, tx, ty, lifted=True)
@@ -452,7 +328,7 @@ class Scene:
 
     # -- what the participant sees (GUI only; no-ops headless)
 
-    def set_camera(self, camera: CameraConfig) -> None:
+    def set_camera(self, camera: Camera) -> None:
         """Use ``camera`` from now on (and move the view there, in a window)."""
         self.config = dataclasses.replace(self.config, camera=camera)
         self.reset_camera()
@@ -517,7 +393,7 @@ class Scene:
         view = p.computeViewMatrixFromYawPitchRoll(
             cam.target_world_m, cam.distance_m, cam.yaw_deg, cam.pitch_deg, 0.0, 2
         )
-        proj = p.computeProjectionMatrixFOV(cam.fov_deg, width_px / height_px, 0.02, 5.0)
+        proj = p.computeProjectionMatrixFOV(CAMERA_FOV_DEG, width_px / height_px, 0.02, 5.0)
         renderer = p.ER_BULLET_HARDWARE_OPENGL if self.config.gui else p.ER_TINY_RENDERER
         _, _, rgba, _, _ = p.getCameraImage(
             width_px, height_px, view, proj, renderer=renderer, physicsClientId=self.client

@@ -47,8 +47,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import TypeVar
 
+from study.config.protocol import Protocol
 from study.errors import ScheduleError, UnbalancedError
-from study.protocol import Protocol
 
 T = TypeVar("T")
 

@@ -1,18 +1,21 @@
 """Library functions behind the CLI: create a study, run a participant, report progress.
 
+Each takes the validated protocol (`study.config.protocol.ProtocolFile`)
+that the command read; none opens a protocol file.
+
 Example::
 
-    from study.protocol import load_protocol
-    from study.runner import ScriptedRunner
-    from study.session import init_study, run_participant
+    from study.config.protocol import DEFAULT_PROTOCOL, load_protocol
+    from study.runtime.scripted import ScriptedRunner
+    from study.runtime.session import init_study, run_participant
 
-    init_study("study.db", load_protocol("protocols/ngsc_2020.toml"))
-    run_participant("study.db", "P01", ScriptedRunner())   # synthetic trials, tests only
+    pf = load_protocol(DEFAULT_PROTOCOL)
+    init_study("study.db", pf)
+    run_participant("study.db", "P01", ScriptedRunner(), pf)   # synthetic trials, tests only
 """
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import traceback
@@ -24,20 +27,23 @@ from typing import Any
 from sqlalchemy import Engine, func, insert, select
 from sqlalchemy.orm import Session
 
-from study import storage
+from study.config.protocol import ProtocolFile
+from study.design.schedule import Schedule, build_schedule
 from study.errors import ParticipantIdError, ProtocolMismatchError, StorageError, TrialAborted
-from study.protocol import ProtocolFile, environment_spec, load_protocol
-from study.runner import TrialOutcome, TrialRecorder, TrialRunner, TrialSpec
-from study.schedule import Schedule, build_schedule
-from study.storage import (
+from study.record import database as storage
+from study.record.recorder import TrialOutcome, TrialRecorder
+from study.record.schema import (
+    PARTICIPANT_CODE_PATTERN,
     EnvironmentRecord,
     Participant,
     ProtocolRecord,
     Study,
     Trial,
+    utcnow,
 )
+from study.runtime.runner import TrialRunner, TrialSpec
 
-_CODE = re.compile(storage.PARTICIPANT_CODE_PATTERN)
+_CODE = re.compile(PARTICIPANT_CODE_PATTERN)
 
 
 def validate_participant_code(code: str) -> str:
@@ -87,9 +93,12 @@ def init_study(
             session.add(study)
             session.flush()
             session.add(_protocol_record(pf, study.id))
-            for name in protocol.environment_names():
-                spec = environment_spec(protocol.environment(name))
-                session.add(EnvironmentRecord(study_id=study.id, name=name, spec=json.dumps(spec)))
+            for name, env in pf.environments.items():
+                session.add(
+                    EnvironmentRecord(
+                        study_id=study.id, name=name, spec=storage.environment_json(env)
+                    )
+                )
             session.flush()
             n_trials = 0
             for plan in schedule.plans:
@@ -141,26 +150,40 @@ def _protocol_record(pf: ProtocolFile, study_id: int) -> ProtocolRecord:
     )
 
 
-def resolve_protocol(
+def scheduled_protocol_path(db: str | os.PathLike[str], code: str) -> str:
+    """Where the protocol ``code`` was scheduled under was read from (to read it again)."""
+    validate_participant_code(code)
+    engine = storage.open_engine(db)
+    try:
+        with Session(engine) as session:
+            participant = storage.get_participant(session, code)
+            record = session.get(ProtocolRecord, participant.protocol_hash)
+            if record is None:
+                raise StorageError(
+                    f"protocol {participant.protocol_hash[:12]} of {participant.code} is missing"
+                )
+            return record.source_path
+    finally:
+        engine.dispose()
+
+
+def check_protocol(
     session: Session,
     participant: Participant,
-    protocol_path: str | os.PathLike[str] | None,
+    pf: ProtocolFile,
     accept_protocol_change: bool,
-) -> ProtocolFile:
-    """The protocol to run ``participant`` under: the file given, or the one it was scheduled from.
+) -> None:
+    """Refuse to run ``participant`` under ``pf`` if it is not the protocol it was scheduled under.
 
-    The file is read again (so an edit is noticed) and its hash compared
-    with the participant's; a different hash raises `ProtocolMismatchError`
-    unless ``accept_protocol_change``, in which case the new protocol is
-    recorded and every attempt stores the hash it ran under.
+    A different hash raises `ProtocolMismatchError` unless
+    ``accept_protocol_change``, in which case the new protocol is recorded
+    and every attempt stores the hash it ran under.
     """
     record = session.get(ProtocolRecord, participant.protocol_hash)
     if record is None:
         raise StorageError(
             f"protocol {participant.protocol_hash[:12]} of {participant.code} is missing"
         )
-    path = protocol_path if protocol_path is not None else record.source_path
-    pf = load_protocol(path)
     if pf.hash != participant.protocol_hash:
         if not accept_protocol_change:
             raise ProtocolMismatchError(
@@ -174,12 +197,11 @@ def resolve_protocol(
             study = storage.get_study(session)
             session.add(_protocol_record(pf, study.id))
             session.commit()
-    return pf
 
 
 def _check_compatible(pf: ProtocolFile, trials: list[Trial]) -> None:
     protocol = pf.protocol
-    known_envs = set(protocol.environment_names())
+    known_envs = set(pf.environments)
     for t in trials:
         if t.method not in protocol.design.methods:
             raise ProtocolMismatchError(
@@ -193,7 +215,9 @@ def _check_compatible(pf: ProtocolFile, trials: list[Trial]) -> None:
             )
 
 
-def _spec(trial: Trial, code: str, length: int, pf: ProtocolFile) -> TrialSpec:
+def _spec(
+    trial: Trial, code: str, length: int, pf: ProtocolFile, position: tuple[int, int]
+) -> TrialSpec:
     p = pf.protocol
     return TrialSpec(
         trial_id=trial.id,
@@ -207,17 +231,27 @@ def _spec(trial: Trial, code: str, length: int, pf: ProtocolFile) -> TrialSpec:
         practice=trial.practice,
         method=trial.method,
         method_label=trial.method_label,
-        environment=p.environment(trial.environment),
-        controller_params=p.controllers.params(),
+        environment=pf.environments[trial.environment],
+        controller_params=pf.controller_params,
         robot_policy=p.controllers.robot_policy,
         controller_seed=trial.controller_seed,
         control_rate_hz=p.timing.control_rate_hz,
-        timeout_s=p.timing.trial_timeout_s,
         joystick=p.joystick,
         protocol_hash=pf.hash,
-        task=p.task,
-        display=p.display,
+        rules=pf.task_rules,
+        camera=p.display,
+        position=position,
     )
+
+
+def _positions(live: list[Trial]) -> dict[int, tuple[int, int]]:
+    """(n, of) of each scheduled trial among the participant's trials of the same kind."""
+    out: dict[int, tuple[int, int]] = {}
+    for practice in (True, False):
+        indices = sorted({t.schedule_index for t in live if t.practice == practice})
+        for n, index in enumerate(indices, start=1):
+            out[index] = (n, len(indices))
+    return out
 
 
 @dataclass(frozen=True)
@@ -250,15 +284,18 @@ def run_participant(
     db: str | os.PathLike[str],
     code: str,
     runner: TrialRunner,
+    pf: ProtocolFile,
     *,
-    protocol_path: str | os.PathLike[str] | None = None,
     accept_protocol_change: bool = False,
     max_trials: int | None = None,
     recover: bool = False,
     rescue_dir: Path | None = None,
     on_trial: Callable[[TrialReport], None] | None = None,
 ) -> RunSummary:
-    """Run ``code``'s next pending trials with ``runner``, in schedule order.
+    """Run ``code``'s next pending trials with ``runner`` under ``pf``, in schedule order.
+
+    ``pf`` must be the protocol the participant was scheduled under
+    (`check_protocol`); `scheduled_protocol_path` says where it was read from.
 
     Attempts left running by a dead process become aborted first (and are
     scheduled again). An aborted attempt (`TrialAborted`, an error of the
@@ -273,7 +310,7 @@ def run_participant(
             engine,
             code,
             runner,
-            protocol_path=protocol_path,
+            pf,
             accept_protocol_change=accept_protocol_change,
             max_trials=max_trials,
             recover=recover,
@@ -288,8 +325,8 @@ def _run(
     engine: Engine,
     code: str,
     runner: TrialRunner,
+    pf: ProtocolFile,
     *,
-    protocol_path: str | os.PathLike[str] | None,
     accept_protocol_change: bool,
     max_trials: int | None,
     recover: bool,
@@ -298,13 +335,14 @@ def _run(
 ) -> RunSummary:
     with Session(engine, expire_on_commit=False) as session:
         participant = storage.get_participant(session, code)
-        pf = resolve_protocol(session, participant, protocol_path, accept_protocol_change)
+        check_protocol(session, participant, pf, accept_protocol_change)
         recovered = storage.recover_running(engine, participant.id, force=recover)
         session.expire_all()
         live = storage.live_trials(session, participant.id)
         pending = [t for t in live if t.status == "planned"]
         _check_compatible(pf, pending)
         length = len(live)
+        positions = _positions(live)
     report = on_trial or (lambda _r: None)
     completed = 0
     stopped: str | None = None
@@ -312,13 +350,13 @@ def _run(
         runner.open()
     try:
         for trial in pending[: max_trials if max_trials is not None else len(pending)]:
-            spec = _spec(trial, code, length, pf)
+            spec = _spec(trial, code, length, pf, positions[trial.schedule_index])
             storage.mark_running(
                 engine,
                 trial.id,
                 runner=runner.name,
                 protocol_hash=pf.hash,
-                started_at=storage.utcnow(),
+                started_at=utcnow(),
                 timeout_s=spec.timeout_s,
                 control_rate_hz=spec.control_rate_hz,
             )

@@ -1,14 +1,14 @@
 """Export the study database as CSV and Parquet, one file per table.
 
 Every row is exported, aborted attempts and practice trials included (the
-columns ``status`` and ``practice`` tell them apart; see `study.storage`).
+columns ``status`` and ``practice`` tell them apart; see `study.record.schema`).
 Rows stream in chunks, so a full study (about 1.5 million samples) never
-sits in memory at once; Parquet columns get their types from the schema,
-not from the first chunk.
+sits in memory at once; Parquet columns get their types from the declared
+schema (`study.record.schema`), not from the first chunk.
 
 Example::
 
-    from study.export import export_database
+    from study.record.export import export_database
     export_database("study.db", "export", formats=("csv", "parquet"))
 """
 
@@ -26,7 +26,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from sqlalchemy import Boolean, DateTime, Float, Integer, Table, func, select
 
-from study import storage
+from study.record import database as storage
+from study.record import schema as db_schema
 
 #: Exported tables in this order.
 EXPORT_TABLES = (
@@ -95,11 +96,11 @@ def export_database(
     try:
         with engine.connect() as conn:
             for name in EXPORT_TABLES:
-                table: Table = storage.Base.metadata.tables[name]
+                table: Table = db_schema.Base.metadata.tables[name]
                 total = conn.execute(select(func.count()).select_from(table)).scalar_one()
                 order = list(table.primary_key.columns) or list(table.columns)
                 columns = [c.name for c in table.columns]
-                schema = pa.schema([pa.field(c.name, _arrow_type(c)) for c in table.columns])
+                arrow_schema = pa.schema([pa.field(c.name, _arrow_type(c)) for c in table.columns])
                 paths: list[Path] = []
                 csv_file = None
                 writer = None
@@ -112,7 +113,7 @@ def export_database(
                         writer.writerow(columns)
                     if "parquet" in formats:
                         paths.append(out / f"{name}.parquet")
-                        parquet = pq.ParquetWriter(paths[-1], schema)
+                        parquet = pq.ParquetWriter(paths[-1], arrow_schema)
                     done = 0
                     result = conn.execution_options(yield_per=CHUNK_ROWS).execute(
                         select(table).order_by(*order)
@@ -122,12 +123,12 @@ def export_database(
                             writer.writerows([_csv_value(v) for v in row] for row in chunk)
                         if parquet is not None:
                             arrays = {c: [row[i] for row in chunk] for i, c in enumerate(columns)}
-                            parquet.write_table(pa.Table.from_pydict(arrays, schema=schema))
+                            parquet.write_table(pa.Table.from_pydict(arrays, schema=arrow_schema))
                         done += len(chunk)
                         if progress is not None:
                             progress(name, done, total)
                     if parquet is not None and done == 0:
-                        parquet.write_table(schema.empty_table())
+                        parquet.write_table(arrow_schema.empty_table())
                     if progress is not None and done == 0:
                         progress(name, 0, 0)
                 finally:

@@ -16,9 +16,13 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from study.devices import DeviceError, init_pygame_input, list_joysticks
+from study.devices.joystick import init_pygame_input, list_joysticks
+from study.errors import DeviceError
+
+app = typer.Typer()
 
 
+@app.command()
 def devices(
     list_only: Annotated[bool, typer.Option("--list", help="List the joysticks and exit.")] = False,
     index: Annotated[int, typer.Option(help="Joystick to show live.", min=0)] = 0,

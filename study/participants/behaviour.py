@@ -70,10 +70,10 @@ Which output a device uses
 --------------------------
 A device should feed `SimulatedInput.raw_axes` (pygame-style axis values,
 the protocol's ``invert`` flags applied the way a real stick reports them)
-through the real joystick's mapping, `study.devices.map_axes`, so dead zone
+through the real joystick's mapping, `study.devices.mapping.map_axes`, so dead zone
 and scaling treat the simulated participant like a person, and take
-`SimulatedInput.trigger` as the trigger edge. `ParticipantScript` does
-exactly that as a `study.devices.ScriptedDevice` script. ``command`` (vx,
+`SimulatedInput.trigger` as the trigger edge. `study.participants.script.ParticipantScript` does
+exactly that as a `study.devices.scripted.ScriptedDevice` script. ``command`` (vx,
 vy in m/s, wz in rad/s) is what the deflections ask for with a linear
 stick and no dead zone: for harnesses without a mapping.
 
@@ -81,7 +81,9 @@ Example::
 
     import numpy as np
     import ngsc
-    from study.participants import ParticipantView, PopulationSpec, SimulatedParticipant
+    from study.participants.behaviour import SimulatedParticipant
+    from study.participants.traits import PopulationSpec
+    from study.participants.view import ParticipantView
 
     rng = np.random.default_rng(7)
     traits = PopulationSpec().sample(rng)
@@ -98,441 +100,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
 
-from ngsc.geometry import TABLE_WORKSPACE, Environment, Pose
-from study.devices import DeviceAction, Observation, map_axes
-from study.errors import Error
-from study.protocol import Joystick
-
-FloatArray = NDArray[np.float64]
-
-
-class ParticipantConfigError(Error, ValueError):
-    """A trait, a population entry or a view is invalid; the message names it and its value."""
-
-
-# Valid range of every trait, inclusive: what a value must satisfy to make
-# sense at all (not what is plausible; `PopulationSpec` says that).
-_TRAIT_RANGES: dict[str, tuple[float, float]] = {
-    "preferred_speed_m_s": (0.005, 1.0),
-    "start_hesitation_s": (0.0, 10.0),
-    "reaction_delay_s": (0.0, 2.0),
-    "perception_noise_m": (0.0, 0.05),
-    "perception_bias_sd_m": (0.0, 0.05),
-    "motor_noise": (0.0, 1.0),
-    "motor_noise_time_constant_s": (0.01, 10.0),
-    "command_smoothing_s": (0.0, 2.0),
-    "obstacle_margin_m": (0.0, 0.2),
-    "course_correction_gain_per_s": (0.0, 20.0),
-    "tolerance_m": (0.001, 0.05),
-    "trigger_miss_probability": (0.0, 0.9),
-    "retry_wait_s": (0.0, 10.0),
-    "yaw_rate_rad_s": (0.01, 10.0),
-    "yaw_tolerance_rad": (0.01, math.pi / 2),
-    "slowdown_radius_m": (0.001, 0.5),
-}
-
-
-@dataclass(frozen=True)
-class ParticipantTraits:
-    """One simulated participant's traits; each is checked against its valid range."""
-
-    #: cruising speed of the gripper the participant aims for
-    preferred_speed_m_s: float
-    #: time from the scene appearing to the first stick input
-    start_hesitation_s: float
-    #: visuomotor delay: it acts on the view of this long ago
-    reaction_delay_s: float
-    #: per-step jitter (sd, per axis) of the perceived gripper position
-    perception_noise_m: float
-    #: sd per axis of the per-trial bias in the perceived gripper position
-    perception_bias_sd_m: float
-    #: stationary sd of the stick noise relative to the commanded speed
-    motor_noise: float
-    #: time constant of that noise (Ornstein-Uhlenbeck)
-    motor_noise_time_constant_s: float
-    #: first-order lag of the stick behind the intention
-    command_smoothing_s: float
-    #: clearance it plans to keep from the pole surface
-    obstacle_margin_m: float
-    #: how fast a sideways deviation of the seen motion builds up a correction
-    course_correction_gain_per_s: float
-    #: perceived distance to the object or place within which it judges itself in place
-    tolerance_m: float
-    #: probability that a trigger press does not register
-    trigger_miss_probability: float
-    #: time beyond the reaction delay it waits to see whether a press worked
-    retry_wait_s: float
-    #: fastest yaw rate it turns the gripper with
-    yaw_rate_rad_s: float
-    #: yaw error it accepts as aligned
-    yaw_tolerance_rad: float
-    #: distance to the goal within which it slows down
-    slowdown_radius_m: float
-
-    def __post_init__(self) -> None:
-        for name, (lo, hi) in _TRAIT_RANGES.items():
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or isinstance(value, bool):
-                raise ParticipantConfigError(f"{name} must be a number, got {value!r}")
-            if not (math.isfinite(value) and lo <= value <= hi):
-                raise ParticipantConfigError(f"{name} must be in [{lo}, {hi}], got {value}")
-
-    def as_dict(self) -> dict[str, float]:
-        """The traits by field name, for storing beside a simulated participant's trials."""
-        return {k: float(v) for k, v in asdict(self).items()}
-
-
-Distribution = Literal["normal", "lognormal"]
-
-
-@dataclass(frozen=True)
-class TraitDistribution:
-    """How one trait varies in a population: mean and sd, truncated to [min, max].
-
-    ``normal`` is a normal truncated to the bounds; ``lognormal`` a log-normal
-    with this mean and sd (of the value, not of its logarithm), truncated the
-    same way. Truncation is by redrawing, so the mean of the draws moves a
-    little toward the middle of the bounds when they cut asymmetrically.
-    """
-
-    mean: float
-    sd: float
-    min: float
-    max: float
-    distribution: Distribution = "normal"
-
-    def __post_init__(self) -> None:
-        for name in ("mean", "sd", "min", "max"):
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or isinstance(value, bool):
-                raise ParticipantConfigError(f"{name} must be a number, got {value!r}")
-            if not math.isfinite(value):
-                raise ParticipantConfigError(f"{name} must be finite, got {value}")
-        if self.sd < 0:
-            raise ParticipantConfigError(f"sd must be >= 0, got {self.sd}")
-        if not self.min <= self.mean <= self.max:
-            raise ParticipantConfigError(
-                f"need min <= mean <= max, got {self.min}, {self.mean}, {self.max}"
-            )
-        if self.distribution not in ("normal", "lognormal"):
-            raise ParticipantConfigError(
-                f"distribution must be 'normal' or 'lognormal', got {self.distribution!r}"
-            )
-        if self.distribution == "lognormal" and self.mean <= 0:
-            raise ParticipantConfigError(f"a lognormal needs mean > 0, got {self.mean}")
-
-    def sample(self, rng: np.random.Generator) -> float:
-        """One draw within [min, max]."""
-        if self.sd == 0 or self.min == self.max:
-            return float(self.mean)
-        for _ in range(_MAX_REDRAWS):
-            if self.distribution == "normal":
-                x = float(rng.normal(self.mean, self.sd))
-            else:
-                sigma2 = math.log1p((self.sd / self.mean) ** 2)
-                x = float(rng.lognormal(math.log(self.mean) - sigma2 / 2, math.sqrt(sigma2)))
-            if self.min <= x <= self.max:
-                return x
-        # Bounds far out in a tail: after this many misses a clipped draw is
-        # a better answer than looping on.
-        return float(min(max(x, self.min), self.max))
-
-
-_MAX_REDRAWS = 1000
-
-
-def _d(mean: float, sd: float, lo: float, hi: float, distribution: Distribution = "normal") -> Any:
-    return field(default=TraitDistribution(mean, sd, lo, hi, distribution))
-
-
-@dataclass(frozen=True)
-class PopulationSpec:
-    """The population simulated participants are drawn from: one `TraitDistribution` per trait.
-
-    The defaults describe novice joystick users, the paper's participants
-    ("no noticeable prior experience with robots"). Where a default comes
-    from is said beside it; where the literature gives no number for this
-    task, the default is a stated guess, never fitted to the paper's Table I.
-    """
-
-    # The protocol's stick tops out at 0.1 m/s. Novices rarely hold a stick
-    # at full deflection while steering around things; half to three quarters
-    # is the guess, a few cm/s at the slow end.
-    preferred_speed_m_s: TraitDistribution = _d(0.06, 0.015, 0.025, 0.1, "lognormal")
-    # Simple reaction time is ~0.2-0.3 s; here the person also has to find
-    # the red object and decide on a way, so most take well under a second
-    # or two; right-skewed like all response times.
-    start_hesitation_s: TraitDistribution = _d(0.8, 0.3, 0.3, 2.0, "lognormal")
-    # Effective delay of manual tracking by eye (McRuer's crossover-model
-    # fits give ~0.15-0.35 s for a human operator).
-    reaction_delay_s: TraitDistribution = _d(0.25, 0.05, 0.15, 0.4)
-    # A few millimetres: how much a judged position on a screen jitters
-    # from one look to the next (a guess; smaller than the bias below).
-    perception_noise_m: TraitDistribution = _d(0.002, 0.001, 0.0005, 0.005)
-    # The paper's participants saw the table through a perspective view with
-    # a limited camera; depth along the line of sight is misjudged by
-    # several millimetres to a centimetre (a guess), steady within a trial.
-    perception_bias_sd_m: TraitDistribution = _d(0.005, 0.002, 0.001, 0.012)
-    # Force and position output of the hand varies with a coefficient of
-    # variation of ~5-15 % (signal-dependent noise, Harris & Wolpert 1998).
-    motor_noise: TraitDistribution = _d(0.12, 0.05, 0.03, 0.3)
-    # Stick wobble is slow compared with the 30 Hz loop (a guess: a few
-    # tenths of a second, tremor aside).
-    motor_noise_time_constant_s: TraitDistribution = _d(0.3, 0.1, 0.1, 0.8)
-    # Hand and stick do not follow an intention instantly: ~0.1-0.2 s
-    # (the neuromuscular lag of operator models).
-    command_smoothing_s: TraitDistribution = _d(0.15, 0.05, 0.05, 0.3)
-    # Clearance people keep from a pole they see on a screen: a few cm, with
-    # some cutting close (a guess, deliberately wide: the bounds reach 8 mm).
-    obstacle_margin_m: TraitDistribution = _d(0.035, 0.015, 0.008, 0.08)
-    # How quickly people lean against a sideways drag: a correction builds
-    # up in about a second (a guess). The crossover limit in
-    # `SimulatedParticipant` caps it for participants with long delays.
-    course_correction_gain_per_s: TraitDistribution = _d(1.5, 0.5, 0.3, 3.0)
-    # How exactly "over the object" they accept before pressing: about the
-    # object's radius (2 cm) or less.
-    tolerance_m: TraitDistribution = _d(0.012, 0.003, 0.005, 0.02)
-    # Trigger presses that do not register: a short or half press now and
-    # then (a guess: a few per cent).
-    trigger_miss_probability: TraitDistribution = _d(0.05, 0.04, 0.0, 0.2)
-    # Looking for the result of a press: about half a second beyond the
-    # reaction delay (a guess).
-    retry_wait_s: TraitDistribution = _d(0.6, 0.2, 0.2, 1.5)
-    # Twisting a stick is slower and less exact than pushing it; the
-    # protocol's maximum is 1 rad/s (a guess: about half of it).
-    yaw_rate_rad_s: TraitDistribution = _d(0.6, 0.2, 0.2, 1.0)
-    # 10-25 degrees looks "aligned" on a screen (a guess).
-    yaw_tolerance_rad: TraitDistribution = _d(0.3, 0.1, 0.1, 0.5)
-    # Final approaches slow down over the last few centimetres (the
-    # deceleration phase of aimed movements, Fitts-like).
-    slowdown_radius_m: TraitDistribution = _d(0.06, 0.02, 0.02, 0.12)
-
-    def __post_init__(self) -> None:
-        for name, (lo, hi) in _TRAIT_RANGES.items():
-            dist = getattr(self, name)
-            if not isinstance(dist, TraitDistribution):
-                raise ParticipantConfigError(
-                    f"{name} must be a TraitDistribution, got {type(dist).__name__}"
-                )
-            if dist.min < lo or dist.max > hi:
-                raise ParticipantConfigError(
-                    f"{name}: bounds [{dist.min}, {dist.max}] must lie within [{lo}, {hi}]"
-                )
-
-    def sample(self, rng: np.random.Generator) -> ParticipantTraits:
-        """One participant's traits, every trait drawn independently from ``rng`` in field order."""
-        values = {f.name: getattr(self, f.name).sample(rng) for f in fields(ParticipantTraits)}
-        return ParticipantTraits(**values)
-
-    def sample_many(self, n: int, rng: np.random.Generator) -> list[ParticipantTraits]:
-        """``n`` participants' traits, drawn one after the other from ``rng``."""
-        if n < 0:
-            raise ParticipantConfigError(f"n must be >= 0, got {n}")
-        return [self.sample(rng) for _ in range(n)]
-
-    @classmethod
-    def from_mapping(cls, data: Mapping[str, Mapping[str, Any]]) -> PopulationSpec:
-        """The population described by ``data`` (a TOML table); absent traits keep their defaults.
-
-        Each entry is ``{mean, sd, min, max, distribution}``; an entry may give
-        only some of them, the rest come from the default. Unknown traits and
-        keys are refused with a message that names them.
-        """
-        default = cls()
-        known = {f.name for f in fields(cls)}
-        changes: dict[str, TraitDistribution] = {}
-        for name, entry in data.items():
-            if name not in known:
-                raise ParticipantConfigError(
-                    f"unknown trait {name!r}; known: {', '.join(sorted(known))}"
-                )
-            if not isinstance(entry, Mapping):
-                raise ParticipantConfigError(f"{name} must be a table, got {entry!r}")
-            base = asdict(getattr(default, name))
-            for key in entry:
-                if key not in base:
-                    raise ParticipantConfigError(
-                        f"{name}.{key}: unknown key; use mean, sd, min, max, distribution"
-                    )
-            try:
-                changes[name] = TraitDistribution(**{**base, **dict(entry)})
-            except ParticipantConfigError as e:
-                raise ParticipantConfigError(f"{name}: {e}") from None
-        return cls(**changes)
-
-    def to_mapping(self) -> dict[str, dict[str, Any]]:
-        """Every trait's distribution as plain values (the inverse of `from_mapping`)."""
-        return {f.name: asdict(getattr(self, f.name)) for f in fields(self)}
-
-
-def _readonly(a: ArrayLike, shape: tuple[int | None, ...], name: str) -> FloatArray:
-    """``a`` as a read-only float array of ``shape`` (None: any length)."""
-    v = np.array(a, dtype=float)
-    fits = v.ndim == len(shape) and all(
-        n is None or n == m for n, m in zip(shape, v.shape, strict=True)
-    )
-    # Three of these run every control step: a Python loop over the handful
-    # of floats costs a fraction of numpy's isfinite-and-reduce.
-    if not fits:
-        want = "(" + ", ".join("n" if n is None else str(n) for n in shape) + ")"
-        raise ParticipantConfigError(f"{name} must have shape {want}, got {v.shape}")
-    if not all(map(math.isfinite, v.ravel().tolist())):
-        raise ParticipantConfigError(f"{name} must be finite, got {v.tolist()}")
-    v.setflags(write=False)
-    return v
-
-
-@dataclass(frozen=True, eq=False)
-class ParticipantView:
-    """What a participant sees at one control step: the screen and the stick, nothing else.
-
-    Positions in metres in the table frame; ``gripper`` is the reached pose.
-    ``grasped_index`` is the object the gripper holds, or None. There is
-    deliberately no field for beliefs, F^-1, alpha or robot actions.
-    """
-
-    time_s: float
-    gripper: Pose
-    grasped_index: int | None
-    #: centres of all objects, shape (n, 2); a held object moves with the gripper
-    object_positions_m: FloatArray
-    #: the red object
-    target_index: int
-    obstacle_center_m: FloatArray
-    obstacle_radius_m: float
-    place_m: FloatArray
-    #: planar speed at full stick deflection
-    max_speed_m_s: float
-    #: yaw rate at full twist
-    max_yaw_rate_rad_s: float
-
-    def __post_init__(self) -> None:
-        if not math.isfinite(self.time_s):
-            raise ParticipantConfigError(f"time_s must be finite, got {self.time_s}")
-        objects = _readonly(self.object_positions_m, (None, 2), "object_positions_m")
-        n = objects.shape[0]
-        if n < 1:
-            raise ParticipantConfigError("object_positions_m must hold at least one object")
-        object.__setattr__(self, "object_positions_m", objects)
-        object.__setattr__(
-            self, "obstacle_center_m", _readonly(self.obstacle_center_m, (2,), "obstacle_center_m")
-        )
-        object.__setattr__(self, "place_m", _readonly(self.place_m, (2,), "place_m"))
-        if not 0 <= self.target_index < n:
-            raise ParticipantConfigError(
-                f"target_index must be in [0, {n - 1}], got {self.target_index}"
-            )
-        if self.grasped_index is not None and not 0 <= self.grasped_index < n:
-            raise ParticipantConfigError(
-                f"grasped_index must be None or in [0, {n - 1}], got {self.grasped_index}"
-            )
-        for name in ("obstacle_radius_m", "max_speed_m_s", "max_yaw_rate_rad_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ParticipantConfigError(f"{name} must be > 0, got {value}")
-
-    @classmethod
-    def from_observation(cls, observation: Observation, joystick: Joystick) -> ParticipantView:
-        """The view of a trial loop's `study.devices.Observation` at the protocol's joystick."""
-        x, y, yaw = (float(v) for v in observation.gripper)
-        return cls(
-            time_s=float(observation.t_s),
-            gripper=Pose(x, y, yaw),
-            grasped_index=observation.held,
-            object_positions_m=np.asarray(observation.objects, dtype=float),
-            target_index=observation.target_index,
-            obstacle_center_m=observation.obstacle.center,
-            obstacle_radius_m=observation.obstacle.radius_m,
-            place_m=observation.place.center,
-            max_speed_m_s=joystick.max_speed_m_s,
-            max_yaw_rate_rad_s=joystick.max_yaw_rate_rad_s,
-        )
-
-    @classmethod
-    def from_environment(
-        cls,
-        env: Environment,
-        *,
-        time_s: float,
-        gripper: Pose,
-        max_speed_m_s: float,
-        max_yaw_rate_rad_s: float,
-        grasped_index: int | None = None,
-        object_positions_m: ArrayLike | None = None,
-    ) -> ParticipantView:
-        """The view of ``env`` with the gripper at ``gripper``; objects where ``env`` puts them
-        unless ``object_positions_m`` says otherwise (a held or dropped object moves)."""
-        objects = env.object_positions() if object_positions_m is None else object_positions_m
-        return cls(
-            time_s=time_s,
-            gripper=gripper,
-            grasped_index=grasped_index,
-            object_positions_m=np.asarray(objects, dtype=float),
-            target_index=env.target_index,
-            obstacle_center_m=env.obstacle.center,
-            obstacle_radius_m=env.obstacle.radius_m,
-            place_m=env.place.center,
-            max_speed_m_s=max_speed_m_s,
-            max_yaw_rate_rad_s=max_yaw_rate_rad_s,
-        )
-
-
-@dataclass(frozen=True)
-class SimulatedInput:
-    """What the participant does with the stick in one control step.
-
-    ``roll``, ``pitch``, ``twist`` are the deflections in [-1, 1] in the
-    table frame: +roll drives +x, +pitch drives +y, +twist turns +yaw
-    (counter-clockwise seen from above). ``trigger`` is True on the one step
-    a press happens (an edge, not a held button). ``vx_m_s``, ``vy_m_s``,
-    ``wz_rad_s`` are what those deflections ask for with a linear stick and
-    no dead zone. A device should use `raw_axes` and ``trigger`` (module
-    docstring).
-    """
-
-    roll: float
-    pitch: float
-    twist: float
-    trigger: bool
-    vx_m_s: float
-    vy_m_s: float
-    wz_rad_s: float
-
-    @property
-    def axes(self) -> tuple[float, float, float]:
-        """The deflections as (pitch, roll, twist), each in [-1, 1]."""
-        return (self.pitch, self.roll, self.twist)
-
-    @property
-    def command(self) -> FloatArray:
-        """[vx, vy, wz] (m/s, m/s, rad/s) the deflections ask for, without a dead zone."""
-        return np.array([self.vx_m_s, self.vy_m_s, self.wz_rad_s])
-
-    def raw_axes(self, joystick: Joystick) -> list[float]:
-        """The axis values, indexed by axis number, as the joystick would report them.
-
-        The protocol's ``invert`` flags say how a device's raw axis relates
-        to the table direction; applying them here means the joystick's own
-        mapping (`study.devices.map_axes`: dead zone, invert, scale) turns
-        these back into the same directions. Axes the mapping does not use
-        read 0, like a stick at rest.
-        """
-        axes = [0.0] * (max(joystick.vx.axis, joystick.vy.axis, joystick.wz.axis) + 1)
-        for mapped, value in (
-            (joystick.vx, self.roll),
-            (joystick.vy, self.pitch),
-            (joystick.wz, self.twist),
-        ):
-            axes[mapped.axis] = -value if mapped.invert else value
-        return axes
-
+from ngsc.geometry import TABLE_WORKSPACE, Workspace, wrap_angle
+from study.errors import ParticipantConfigError
+from study.participants.traits import ParticipantTraits
+from study.participants.view import ParticipantView, SimulatedInput
 
 # Fixed parts of the model. They are constants, not traits, because they
 # describe the way people do these things rather than how people differ, and
@@ -583,11 +157,6 @@ _TOLERANCE_SHRINK = 0.8
 _TOLERANCE_FLOOR_M = 0.003
 
 
-def _wrap_half(angle: float) -> float:
-    """``angle`` wrapped into [-pi/2, pi/2): a two-finger gripper is symmetric under pi."""
-    return (angle + math.pi / 2) % math.pi - math.pi / 2
-
-
 def _segment_clearance(px: float, py: float, gx: float, gy: float, cx: float, cy: float) -> float:
     """Distance from (cx, cy) to the segment from (px, py) to (gx, gy)."""
     dx, dy = gx - px, gy - py
@@ -597,7 +166,15 @@ def _segment_clearance(px: float, py: float, gx: float, gy: float, cx: float, cy
 
 
 def _detour_length(
-    px: float, py: float, gx: float, gy: float, cx: float, cy: float, r: float, side: int
+    px: float,
+    py: float,
+    gx: float,
+    gy: float,
+    cx: float,
+    cy: float,
+    r: float,
+    side: int,
+    ws: Workspace,
 ) -> float:
     """Length of the way from p around the circle (c, r) to g, counter-clockwise if ``side`` > 0.
 
@@ -611,7 +188,6 @@ def _detour_length(
     end = phi_g - side * ag
     arc = ((end - start) * side) % (2.0 * math.pi)
     length = math.sqrt(dp * dp - r * r) + math.sqrt(dg * dg - r * r) + r * arc
-    ws = TABLE_WORKSPACE
     for k in range(13):
         a = start + side * arc * k / 12
         x, y = cx + r * math.cos(a), cy + r * math.sin(a)
@@ -625,11 +201,17 @@ class SimulatedParticipant:
 
     ``rng`` drives every random choice; the same traits, seed and views give
     the same inputs. ``rate_hz`` is the control rate `act` is called at: it
-    sets the time step of the stick's lag and noise.
+    sets the time step of the stick's lag and noise. ``workspace`` is the
+    task's (`ngsc.task.TaskRules.workspace`): the table it plans its way
+    around the pole on.
     """
 
     def __init__(
-        self, traits: ParticipantTraits, rng: np.random.Generator, rate_hz: float = 30.0
+        self,
+        traits: ParticipantTraits,
+        rng: np.random.Generator,
+        rate_hz: float = 30.0,
+        workspace: Workspace = TABLE_WORKSPACE,
     ) -> None:
         if not isinstance(traits, ParticipantTraits):
             raise ParticipantConfigError(
@@ -643,6 +225,7 @@ class SimulatedParticipant:
             raise ParticipantConfigError(f"rate_hz must be in (0, 1000], got {rate_hz}")
         self.traits = traits
         self.rng = rng
+        self.workspace = workspace
         self.rate_hz = float(rate_hz)
         self._dt = 1.0 / self.rate_hz
         # Everything between pushing the stick and judging the result: the
@@ -880,8 +463,8 @@ class SimulatedParticipant:
         if _segment_clearance(px, py, gx, gy, cx, cy) >= r_plan - 1e-4:
             return ex / eg, ey / eg
         if self._side is None:
-            ccw = _detour_length(px, py, gx, gy, cx, cy, radius, 1)
-            cw = _detour_length(px, py, gx, gy, cx, cy, radius, -1)
+            ccw = _detour_length(px, py, gx, gy, cx, cy, radius, 1, self.workspace)
+            cw = _detour_length(px, py, gx, gy, cx, cy, radius, -1, self.workspace)
             shorter, longer = (1, -1) if ccw <= cw else (-1, 1)
             p_shorter = 1.0 / (1.0 + math.exp(-abs(ccw - cw) / _SIDE_CHOICE_SCALE_M))
             self._side = shorter if u_side < p_shorter else longer
@@ -965,7 +548,8 @@ class SimulatedParticipant:
             if self._frozen_yaw is None:
                 self._frozen_yaw = math.atan2(goal[1] - py, goal[0] - px)
             bearing = self._frozen_yaw
-        error = _wrap_half(bearing - yaw_seen)
+        # a two-finger gripper is symmetric under a half turn
+        error = wrap_angle(bearing - yaw_seen, math.pi)
         if self._turning:
             if abs(error) < 0.5 * tr.yaw_tolerance_rad:
                 self._turning = False
@@ -974,36 +558,3 @@ class SimulatedParticipant:
         rate = min(tr.yaw_rate_rad_s, seen.max_yaw_rate_rad_s)
         wz = min(max(_YAW_GAIN_PER_S * error, -rate), rate) if self._turning else 0.0
         return wz, abs(error) <= tr.yaw_tolerance_rad
-
-
-class ParticipantScript:
-    """One trial of a simulated participant as a `study.devices.ScriptedDevice` script.
-
-    Each call turns the trial loop's `Observation` into a `ParticipantView`,
-    lets the participant act, and maps its raw axes through the joystick's
-    own `study.devices.map_axes`; the trigger becomes the grasp edge. The
-    first call of a script resets the participant, so make one script per
-    trial (``PyBulletRunner.script_factory``) and keep one
-    `SimulatedParticipant` per participant across its trials::
-
-        person = SimulatedParticipant(traits, rng, spec.control_rate_hz)
-        device = ScriptedDevice(ParticipantScript(person, spec.joystick))
-    """
-
-    def __init__(self, participant: SimulatedParticipant, joystick: Joystick) -> None:
-        self.participant = participant
-        self.joystick = joystick
-        self._started = False
-        #: the participant's last input, for logging its traits' effect
-        self.last_input: SimulatedInput | None = None
-
-    def __call__(self, observation: Observation) -> DeviceAction:
-        """The device reading for this step: the mapped command and the trigger edge."""
-        view = ParticipantView.from_observation(observation, self.joystick)
-        if not self._started:
-            self.participant.reset(view)
-            self._started = True
-        step = self.participant.act(view)
-        self.last_input = step
-        command = map_axes(step.raw_axes(self.joystick), self.joystick)
-        return DeviceAction(command, grasp=step.trigger)

@@ -1,12 +1,15 @@
 """``study dry-run``: the whole study with simulated participants, then its analysis.
 
 The dry-run uses the real pipeline end to end: the protocol's schedule
-(`study.session.init_study` with simulated participants S01, S02, ...),
-the PyBullet trial runner and trial loop (`study.teleop`, headless, as
-fast as possible), the storage, and the analysis (`analysis.report.analyze`).
-Only the person is simulated: each participant is a
-`study.participants.SimulatedParticipant` driving the scripted input
-device through the joystick's own axis mapping.
+(`study.runtime.session.init_study` with simulated participants S01, S02,
+...), the PyBullet trial runner and trial loop (`study.runtime.teleop`,
+headless, as fast as possible), the storage, and the analysis
+(`analysis.report.analyze`). Only the person is simulated: each
+participant is a `study.participants.behaviour.SimulatedParticipant`
+driving the scripted input device through the joystick's own axis mapping.
+
+It receives the validated protocol (`study.config.protocol.ProtocolFile`);
+each worker process gets the same object, not a path to read.
 
 Participants run in parallel, one process each at a time (``workers``);
 each process has its own PyBullet client and database connection, and
@@ -44,35 +47,32 @@ import tomli_w
 from sqlalchemy import func, inspect, select
 from sqlalchemy.orm import Session
 
-from study import storage
-from study.errors import Error
-from study.protocol import ProtocolFile, load_protocol
+from study.config.protocol import ProtocolFile, parse_protocol_text
+from study.errors import DryRunError
+from study.participants.traits import ParticipantTraits
+from study.record import database as storage
+from study.record.schema import Participant, Study, Trial
 
 #: how many aborted attempts in a row end a participant's run in a dry-run
 MAX_CONSECUTIVE_ABORTS = 3
 
 
-class DryRunError(Error):
-    """A dry-run that cannot start or finish (a database of another study, a participant stuck)."""
-
-
 def protocol_with_overrides(
-    path: str | os.PathLike[str],
+    pf: ProtocolFile,
     out_dir: Path,
     participants: int | None = None,
     sets: int | None = None,
 ) -> ProtocolFile:
-    """The protocol in ``path``, with another participant count or number of sets.
+    """``pf`` with another participant count or number of sets.
 
-    Without overrides it is the file itself. With them, the changed protocol
+    Without overrides it is ``pf`` itself. With them, the changed protocol
     is written to ``<out_dir>/protocol.toml`` (the file's values, with
-    ``design.participants`` / ``design.sets`` replaced) and loaded from
-    there, so the study records a file that really holds what ran, with its
-    own hash, and resuming reads the same file again.
+    ``design.participants`` / ``design.sets`` replaced) and recorded as read
+    from there, so the study records a file that really holds what ran, with
+    its own hash, and resuming reads the same file again.
     """
     if participants is None and sets is None:
-        return load_protocol(path)
-    pf = load_protocol(path)  # refuses a bad file with its own one-line message
+        return pf
     data = tomllib.loads(pf.toml_text)
     if participants is not None:
         data["design"]["participants"] = participants
@@ -84,10 +84,9 @@ def protocol_with_overrides(
         if v is not None
     )
     target = out_dir / "protocol.toml"
-    target.write_text(
-        f"# {pf.source_path} with the dry-run's overrides: {note}\n" + tomli_w.dumps(data)
-    )
-    return load_protocol(target)
+    text = f"# {pf.source_path} with the dry-run's overrides: {note}\n" + tomli_w.dumps(data)
+    target.write_text(text)
+    return parse_protocol_text(text, str(target.resolve()))
 
 
 def participant_number(code: str) -> int:
@@ -95,10 +94,10 @@ def participant_number(code: str) -> int:
     return int(code[1:])
 
 
-def participant_traits(pf: ProtocolFile, code: str) -> Any:
+def participant_traits(pf: ProtocolFile, code: str) -> ParticipantTraits:
     """The traits of simulated participant ``code``, drawn from the protocol's population."""
     rng = np.random.default_rng([pf.protocol.seed, participant_number(code)])
-    return pf.protocol.simulation.population_spec().sample(rng)
+    return pf.population.sample(rng)
 
 
 @dataclass(frozen=True)
@@ -114,15 +113,16 @@ class ParticipantRun:
 
 def make_simulated_runner(pf: ProtocolFile, code: str) -> Any:
     """The headless PyBullet runner whose input is simulated participant ``code``."""
-    from study.participants import ParticipantScript, SimulatedParticipant
-    from study.teleop import make_runner
+    from study.participants.behaviour import SimulatedParticipant
+    from study.participants.script import ParticipantScript
+    from study.runtime.teleop import make_runner
 
     traits = participant_traits(pf, code)
     number = participant_number(code)
 
     def script(spec: Any) -> ParticipantScript:
         rng = np.random.default_rng([pf.protocol.seed, number, spec.schedule_index, spec.attempt])
-        person = SimulatedParticipant(traits, rng, spec.control_rate_hz)
+        person = SimulatedParticipant(traits, rng, spec.control_rate_hz, spec.rules.workspace)
         return ParticipantScript(person, spec.joystick)
 
     return make_runner(
@@ -130,14 +130,11 @@ def make_simulated_runner(pf: ProtocolFile, code: str) -> Any:
     )
 
 
-def _run_participant(args: tuple[str, str, str]) -> ParticipantRun:
+def _run_participant(args: tuple[str, str, ProtocolFile]) -> ParticipantRun:
     """Worker: run ``code``'s pending trials until none is left (or it keeps failing)."""
-    db, code, canonical = args
-    from study.protocol import Protocol
-    from study.session import run_participant
+    db, code, pf = args
+    from study.runtime.session import run_participant
 
-    protocol = Protocol.model_validate_json(canonical)
-    pf = ProtocolFile(protocol, "<dry-run>", "", canonical, "")
     runner = make_simulated_runner(pf, code)
     completed = aborted = 0
     consecutive = 0
@@ -145,7 +142,7 @@ def _run_participant(args: tuple[str, str, str]) -> ParticipantRun:
     runner.open()
     try:
         while True:
-            summary = run_participant(db, code, runner)
+            summary = run_participant(db, code, runner, pf)
             completed += summary.completed
             if summary.remaining == 0:
                 break
@@ -168,10 +165,10 @@ def _run_participant(args: tuple[str, str, str]) -> ParticipantRun:
 def _counts(engine: Any) -> tuple[int, int]:
     """(completed scheduled trials, scheduled trials) in the database."""
     # Every scheduled trial has exactly one attempt that is not aborted.
-    count = select(func.count()).select_from(storage.Trial)
+    count = select(func.count()).select_from(Trial)
     with Session(engine) as session:
-        total = session.scalar(count.where(storage.Trial.status != "aborted"))
-        done = session.scalar(count.where(storage.Trial.status == "completed"))
+        total = session.scalar(count.where(Trial.status != "aborted"))
+        done = session.scalar(count.where(Trial.status == "completed"))
     return int(done or 0), int(total or 0)
 
 
@@ -185,7 +182,7 @@ class DryRunResult:
 
 
 def dry_run(
-    protocol_path: str | os.PathLike[str],
+    protocol: ProtocolFile,
     out_dir: str | os.PathLike[str],
     *,
     db: str | None = None,
@@ -207,7 +204,7 @@ def dry_run(
     started = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    pf = protocol_with_overrides(protocol_path, out, participants, sets)
+    pf = protocol_with_overrides(protocol, out, participants, sets)
     db_target = db if db is not None else str(out / "study.db")
     url = storage.resolve_url(db_target)
     resumed = _has_study(url)
@@ -215,7 +212,7 @@ def dry_run(
         _check_same_study(url, pf)
         echo(f"resuming the dry-run in {db_target}")
     else:
-        from study.session import init_study
+        from study.runtime.session import init_study
 
         init = init_study(db_target, pf, allow_unbalanced=allow_unbalanced, simulated=True)
         echo(
@@ -228,7 +225,7 @@ def dry_run(
     engine = storage.open_engine(db_target)
     runs: list[ParticipantRun] = []
     try:
-        jobs = [(db_target, code, pf.canonical_json) for code in codes]
+        jobs = [(db_target, code, pf) for code in codes]
         ctx = multiprocessing.get_context("spawn")
         with _one_thread_per_worker(), ctx.Pool(max(1, min(workers, len(codes)))) as pool:
             pending = pool.imap_unordered(_run_participant, jobs)
@@ -291,7 +288,7 @@ def _has_study(url: str) -> bool:
             return False
         storage.check_schema(engine)
         with Session(engine) as session:
-            return session.scalar(select(func.count()).select_from(storage.Study)) > 0
+            return session.scalar(select(func.count()).select_from(Study)) > 0
     finally:
         engine.dispose()
 
@@ -300,8 +297,8 @@ def _check_same_study(url: str, pf: ProtocolFile) -> None:
     engine = storage.open_engine(url)
     try:
         with Session(engine) as session:
-            study = session.scalars(select(storage.Study)).one()
-            simulated = session.scalars(select(storage.Participant.simulated)).all()
+            study = session.scalars(select(Study)).one()
+            simulated = session.scalars(select(Participant.simulated)).all()
     finally:
         engine.dispose()
     if study.protocol_hash != pf.hash:
@@ -317,9 +314,7 @@ def _participant_codes(url: str) -> list[str]:
     engine = storage.open_engine(url)
     try:
         with Session(engine) as session:
-            return list(
-                session.scalars(select(storage.Participant.code).order_by(storage.Participant.code))
-            )
+            return list(session.scalars(select(Participant.code).order_by(Participant.code)))
     finally:
         engine.dispose()
 

@@ -13,11 +13,21 @@ keys, every default filled in). Comments and layout do not change it; any
 value does, including a changed default of the controllers' parameters in
 `ngsc`. Each participant stores the hash it was scheduled under.
 
+A protocol is read and validated once, by the command that was given it,
+into a `ProtocolFile`: the validated tables, where the file came from, its
+text and hash, and what the layers below need built from it (the
+environments, the controllers' parameters, the task's rules, the simulated
+population). Nothing below the CLI opens the file again.
+
+The paper's protocol ships inside the package (`DEFAULT_PROTOCOL`, the
+repository's ``protocols/`` folder installed as ``study/protocols``), so
+an installed wheel finds it from any directory.
+
 Example::
 
-    from study.protocol import load_protocol
-    pf = load_protocol("protocols/ngsc_2020.toml")
-    pf.protocol.design.methods, pf.short_hash
+    from study.config.protocol import DEFAULT_PROTOCOL, load_protocol
+    pf = load_protocol(DEFAULT_PROTOCOL)
+    pf.protocol.design.methods, pf.short_hash, pf.task_rules
 """
 
 from __future__ import annotations
@@ -32,25 +42,27 @@ import tomllib
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
+from pydantic import Field, ValidationError, create_model, model_validator
 from pydantic import field_validator as _field_validator
 
 import ngsc
 from ngsc.geometry import Cylinder, Environment, Pose
-from study.errors import ProtocolError
+from ngsc.task import TaskRules
+from study.devices.mapping import JoystickMapping
+from study.errors import ParticipantConfigError, ProtocolError
+from study.participants.traits import PopulationSpec
+from study.sim.camera import Camera
+from study.strict import StrictModel
 
-#: The paper's protocol, in the repository's protocols/ folder (absolute, so
-#: commands find it from any working directory).
-DEFAULT_PROTOCOL = Path(__file__).resolve().parents[1] / "protocols" / "ngsc_2020.toml"
+#: The paper's protocol: ``protocols/ngsc_2020.toml``, package data of `study`
+#: (an absolute path, so commands find it from any working directory).
+DEFAULT_PROTOCOL = Path(str(resources.files("study.protocols").joinpath("ngsc_2020.toml")))
 
 _NAME = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
 
 def _unique(values: list[str], what: str) -> list[str]:
@@ -62,7 +74,7 @@ def _unique(values: list[str], what: str) -> list[str]:
     return values
 
 
-class Design(_Strict):
+class Design(StrictModel):
     """Who does what: participants, methods, environments, sets."""
 
     participants: Annotated[int, Field(ge=1, le=999)]
@@ -88,19 +100,19 @@ class Design(_Strict):
         return len(self.methods) * len(self.environments)
 
 
-class Timing(_Strict):
+class Timing(StrictModel):
     """Control rate and the per-trial timeout (a trial that times out is a failure, still data)."""
 
     control_rate_hz: Annotated[float, Field(gt=0, le=1000)]
     trial_timeout_s: Annotated[float, Field(gt=0, le=3600)]
 
 
-class Practice(_Strict):
+class Practice(StrictModel):
     """Practice trials before the first set: not analysed (``trials.practice``)."""
 
     trials_per_method: Annotated[int, Field(ge=0, le=10)]
     #: environments cycled through by the practice trials
-    environments: list[str] = []
+    environments: list[str] = Field(default_factory=list)
 
     @_field_validator("environments")
     @classmethod
@@ -108,56 +120,35 @@ class Practice(_Strict):
         return _unique(environments, "practice environment")
 
 
-class Task(_Strict):
-    """The task's rules (metres, radians); a missing ``[task]`` table takes these defaults.
+class Task(StrictModel):
+    """The ``[task]`` table: the task's rules (`ngsc.task`); a missing table takes their defaults.
 
-    A trigger within ``grasp_radius_m`` of an object's centre grasps it, a
-    release of the red object within ``place_radius_m`` of the place's centre
-    succeeds (`study.trial_loop`). The paper attaches the object "when
-    grasping is initiated" and states no alignment rule, so by default the
-    gripper's yaw is not checked; ``grasp_yaw_tolerance_rad`` requires it to
-    be within that angle of the approach direction (either finger pair).
+    The paper attaches the object "when grasping is initiated" and states
+    no alignment rule, so by default the gripper's yaw is not checked;
+    ``grasp_yaw_tolerance_rad`` requires it to be within that angle of the
+    approach direction (either finger pair). The timeout is
+    ``timing.trial_timeout_s``; `ProtocolFile.task_rules` joins the two.
     """
 
-    grasp_radius_m: Annotated[float, Field(gt=0, le=0.1)] = 0.02
-    place_radius_m: Annotated[float, Field(gt=0, le=0.1)] = 0.02
+    grasp_radius_m: Annotated[float, Field(gt=0, le=0.1)] = TaskRules.grasp_radius_m
+    place_radius_m: Annotated[float, Field(gt=0, le=0.1)] = TaskRules.place_radius_m
     grasp_yaw_tolerance_rad: Annotated[float, Field(gt=0, le=math.pi / 2)] | None = None
 
 
-class Display(_Strict):
-    """The participant's fixed camera; a missing ``[display]`` table takes these defaults.
-
-    What participants see is part of the study, so it is in the protocol and
-    its hash. Angles in degrees as PyBullet takes them (``yaw_deg`` -90 looks
-    along +x, from behind the robot; ``pitch_deg`` below 0 looks down);
-    ``target_world_m`` in the world frame (the robot's base at the origin, x
-    ahead, z up; `study.scene.TableFrame`).
-    """
-
-    camera_distance_m: Annotated[float, Field(gt=0, le=5)] = 0.9
-    camera_yaw_deg: Annotated[float, Field(ge=-360, le=360)] = -90.0
-    camera_pitch_deg: Annotated[float, Field(ge=-89.9, le=-1)] = -68.0
-    camera_target_world_m: Annotated[list[float], Field(min_length=3, max_length=3)] = [
-        0.6,
-        0.0,
-        0.0,
-    ]
-
-
-class CylinderSpec(_Strict):
+class CylinderSpec(StrictModel):
     x_m: float
     y_m: float
     radius_m: Annotated[float, Field(gt=0)]
     height_m: Annotated[float, Field(gt=0)] = 0.1
 
 
-class PoseSpec(_Strict):
+class PoseSpec(StrictModel):
     x_m: float
     y_m: float
     yaw_rad: float
 
 
-class EnvironmentSpec(_Strict):
+class EnvironmentSpec(StrictModel):
     """An inline environment, checked by constructing `ngsc.geometry.Environment`."""
 
     name: Annotated[str, Field(pattern=_NAME)]
@@ -189,40 +180,8 @@ class EnvironmentSpec(_Strict):
             raise ValueError(str(e)) from None
 
 
-class Axis(_Strict):
-    """One joystick axis: its index (pygame numbering) and whether to flip its sign."""
-
-    axis: Annotated[int, Field(ge=0, le=31)]
-    invert: bool = False
-
-
-class Joystick(_Strict):
-    """How the joystick drives the gripper (paper: pitch/roll move it, twist rotates it)."""
-
-    #: a substring of the device name to pick; empty picks the first joystick found
-    device_name: str = ""
-    vx: Axis
-    vy: Axis
-    wz: Axis
-    deadzone: Annotated[float, Field(ge=0, lt=1)]
-    max_speed_m_s: Annotated[float, Field(gt=0, le=1)]
-    max_yaw_rate_rad_s: Annotated[float, Field(gt=0, le=10)]
-    grasp_button: Annotated[int, Field(ge=0, le=63)]
-    pause_button: Annotated[int, Field(ge=0, le=63)]
-
-    @model_validator(mode="after")
-    def _distinct(self) -> Joystick:
-        axes = {"vx": self.vx.axis, "vy": self.vy.axis, "wz": self.wz.axis}
-        for a, b in (("vx", "vy"), ("vx", "wz"), ("vy", "wz")):
-            if axes[a] == axes[b]:
-                raise ValueError(f"{a} and {b} both use axis {axes[a]}; each needs its own")
-        if self.grasp_button == self.pause_button:
-            raise ValueError(f"grasp_button and pause_button are both button {self.grasp_button}")
-        return self
-
-
-def _params_model(cls: type[Any]) -> type[_Strict]:
-    """A strict pydantic model with the fields of the frozen dataclass ``cls``.
+def _params_model(cls: type[Any]) -> type[StrictModel]:
+    """A strict pydantic model, ``<cls>Spec``, with the fields of the frozen dataclass ``cls``.
 
     Its validator builds ``cls`` too, so the ranges `ngsc` checks in
     ``__post_init__`` are checked here, with ngsc's message.
@@ -232,38 +191,38 @@ def _params_model(cls: type[Any]) -> type[_Strict]:
         f.name: (hints[f.name], f.default) for f in dataclasses.fields(cls) if f.init
     }
 
-    def check(self: _Strict) -> _Strict:
+    def check(self: StrictModel) -> StrictModel:
         try:
             cls(**self.model_dump())
         except ngsc.Error as e:
             raise ValueError(str(e)) from None
         return self
 
-    model: type[_Strict] = create_model(  # type: ignore[call-overload]
+    model: type[StrictModel] = create_model(  # type: ignore[call-overload]
         f"{cls.__name__}Spec",
-        __base__=_Strict,
+        __base__=StrictModel,
         __validators__={"check_ranges": model_validator(mode="after")(check)},
         **fields,
     )
     return model
 
 
-FisherSpec = _params_model(ngsc.FisherParams)
-BeliefSpec = _params_model(ngsc.BeliefParams)
-BlendingSpec = _params_model(ngsc.BlendingParams)
-AvoidanceSpec = _params_model(ngsc.AvoidanceParams)
+FisherParamsSpec = _params_model(ngsc.FisherParams)
+BeliefParamsSpec = _params_model(ngsc.BeliefParams)
+BlendingParamsSpec = _params_model(ngsc.BlendingParams)
+AvoidanceParamsSpec = _params_model(ngsc.AvoidanceParams)
 
 
-class Controllers(_Strict):
+class Controllers(StrictModel):
     """The controllers' parameters; a missing table takes `ngsc`'s defaults (hashed too)."""
 
     #: "network": the trained policy shipped with ngsc (the paper's setup);
     #: "analytic": `ngsc.AnalyticExpert`
     robot_policy: Literal["network", "analytic"] = "network"
-    fisher: FisherSpec = FisherSpec()  # type: ignore[valid-type]
-    beliefs: BeliefSpec = BeliefSpec()  # type: ignore[valid-type]
-    blending: BlendingSpec = BlendingSpec()  # type: ignore[valid-type]
-    avoidance: AvoidanceSpec = AvoidanceSpec()  # type: ignore[valid-type]
+    fisher: FisherParamsSpec = FisherParamsSpec()  # type: ignore[valid-type]
+    beliefs: BeliefParamsSpec = BeliefParamsSpec()  # type: ignore[valid-type]
+    blending: BlendingParamsSpec = BlendingParamsSpec()  # type: ignore[valid-type]
+    avoidance: AvoidanceParamsSpec = AvoidanceParamsSpec()  # type: ignore[valid-type]
 
     def params(self) -> ngsc.ControllerParams:
         """The `ngsc.ControllerParams` these values describe."""
@@ -275,35 +234,32 @@ class Controllers(_Strict):
         )
 
 
-class Simulation(_Strict):
+class Simulation(StrictModel):
     """Simulated participants for ``study dry-run``: the population their traits come from.
 
-    ``population`` holds one table per trait of `study.participants.ParticipantTraits`
+    ``population`` holds one table per trait of `study.participants.traits.ParticipantTraits`
     (``{mean, sd, min, max, distribution}``; a table may give only some keys,
-    a missing trait keeps `study.participants.PopulationSpec`'s default).
+    a missing trait keeps `study.participants.traits.PopulationSpec`'s default).
     Each simulated participant's traits are drawn from it with a seed derived
     from the protocol's seed and the participant's code.
     """
 
-    population: dict[str, dict[str, float | str]] = {}
+    population: dict[str, dict[str, float | str]] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _valid_population(self) -> Simulation:
         self.population_spec()
         return self
 
-    def population_spec(self) -> Any:
-        """The `study.participants.PopulationSpec` this table describes."""
-        # Imported here: study.participants imports this module (for Joystick).
-        from study.participants import ParticipantConfigError, PopulationSpec
-
+    def population_spec(self) -> PopulationSpec:
+        """The `study.participants.traits.PopulationSpec` this table describes."""
         try:
             return PopulationSpec.from_mapping(self.population)
         except ParticipantConfigError as e:
             raise ValueError(str(e)) from None
 
 
-class Protocol(_Strict):
+class Protocol(StrictModel):
     """A whole protocol file."""
 
     name: Annotated[str, Field(pattern=_NAME)]
@@ -315,12 +271,12 @@ class Protocol(_Strict):
     labels: dict[str, Annotated[str, Field(min_length=1, max_length=64)]]
     timing: Timing
     practice: Practice
-    joystick: Joystick
+    joystick: JoystickMapping
     controllers: Controllers
     task: Task = Field(default_factory=Task)
-    display: Display = Field(default_factory=Display)
+    display: Camera = Field(default_factory=Camera)
     #: environments defined in the file, beside `ngsc.STUDY_ENVIRONMENTS`
-    environments: list[EnvironmentSpec] = []
+    environments: list[EnvironmentSpec] = Field(default_factory=list)
     #: the simulated participants' population (dry-runs only)
     simulation: Simulation = Field(default_factory=Simulation)
 
@@ -392,23 +348,63 @@ def _cross_field_problems(p: Protocol) -> list[tuple[str, str]]:
 
 @dataclass(frozen=True)
 class ProtocolFile:
-    """A validated protocol with where it came from and its content hash."""
+    """A validated protocol, where it came from, its hash, and what is built from it.
+
+    Made by `load_protocol` or `parse_protocol_text`, once; the layers
+    below receive it and read these fields instead of the file.
+    """
 
     protocol: Protocol
+    #: the file's absolute path (what a study records and resumes from)
     source_path: str
     toml_text: str
     canonical_json: str
     hash: str
+    #: every environment the schedule uses, by name
+    environments: Mapping[str, Environment]
+    controller_params: ngsc.ControllerParams
+    #: the ``[task]`` table with the timeout: the rules every trial runs by
+    task_rules: TaskRules
+    #: the simulated participants' population
+    population: PopulationSpec
 
     @property
     def short_hash(self) -> str:
         return self.hash[:12]
 
+    @classmethod
+    def from_protocol(cls, protocol: Protocol, source_path: str, toml_text: str) -> ProtocolFile:
+        """The `ProtocolFile` of an already validated ``protocol``."""
+        canonical = canonical_json(protocol)
+        task = protocol.task
+        return cls(
+            protocol=protocol,
+            source_path=source_path,
+            toml_text=toml_text,
+            canonical_json=canonical,
+            hash=hashlib.sha256(canonical.encode("utf-8")).hexdigest(),
+            environments={
+                name: protocol.environment(name) for name in protocol.environment_names()
+            },
+            controller_params=protocol.controllers.params(),
+            task_rules=TaskRules(
+                grasp_radius_m=task.grasp_radius_m,
+                place_radius_m=task.place_radius_m,
+                timeout_s=protocol.timing.trial_timeout_s,
+                grasp_yaw_tolerance_rad=task.grasp_yaw_tolerance_rad,
+            ),
+            population=protocol.simulation.population_spec(),
+        )
+
 
 def canonical_json(protocol: Protocol) -> str:
     """The protocol as JSON with sorted keys and no whitespace: what the hash covers."""
+    # by_alias: the camera's keys as the file writes them (`study.sim.camera`)
     return json.dumps(
-        protocol.model_dump(mode="json"), sort_keys=True, separators=(",", ":"), allow_nan=False
+        protocol.model_dump(mode="json", by_alias=True),
+        sort_keys=True,
+        separators=(",", ":"),
+        allow_nan=False,
     )
 
 
@@ -486,28 +482,22 @@ def load_protocol(path: str | os.PathLike[str]) -> ProtocolFile:
         toml_text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise ProtocolError(f"{source}: not UTF-8 text (byte {e.start})") from None
+    # The absolute path is what the study records, so that resuming from
+    # another working directory reads the same file again.
+    return parse_protocol_text(toml_text, str(p.resolve()), source)
+
+
+def parse_protocol_text(
+    toml_text: str, source_path: str, source: str | None = None
+) -> ProtocolFile:
+    """The validated protocol in ``toml_text``, recorded as coming from ``source_path``.
+
+    ``source`` names the file in error messages (default ``source_path``).
+    Raises `ProtocolError` with one line ``source: field: problem``.
+    """
+    where = source_path if source is None else source
     try:
         data = tomllib.loads(toml_text)
     except tomllib.TOMLDecodeError as e:
-        raise ProtocolError(_one_line(f"{source}: TOML syntax: {e}")) from None
-    protocol = parse_protocol(data, source)
-    canonical = canonical_json(protocol)
-    digest = hashlib.sha256(canonical.encode("utf-8")).hexdigest()
-    # The absolute path is what the study records, so that resuming from
-    # another working directory reads the same file again.
-    return ProtocolFile(protocol, str(p.resolve()), toml_text, canonical, digest)
-
-
-def environment_spec(env: Environment) -> dict[str, Any]:
-    """The JSON-ready description of ``env`` stored in the ``environments`` table."""
-
-    def cyl(c: Cylinder) -> dict[str, float]:
-        return {"x_m": c.x_m, "y_m": c.y_m, "radius_m": c.radius_m, "height_m": c.height_m}
-
-    return {
-        "objects": [cyl(o) for o in env.objects],
-        "target_index": env.target_index,
-        "obstacle": cyl(env.obstacle),
-        "place": cyl(env.place),
-        "start": {"x_m": env.start.x_m, "y_m": env.start.y_m, "yaw_rad": env.start.yaw_rad},
-    }
+        raise ProtocolError(_one_line(f"{where}: TOML syntax: {e}")) from None
+    return ProtocolFile.from_protocol(parse_protocol(data, where), source_path, toml_text)

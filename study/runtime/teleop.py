@@ -1,10 +1,10 @@
 """The PyBullet teleoperation runner behind ``study run``: scene, device, controller, trial loop.
 
-`make_runner` is the ``pybullet`` entry of `study.runner.RUNNERS`. It
+`make_runner` is the ``pybullet`` entry of `study.runtime.runner.RUNNERS`. It
 opens one PyBullet client for the whole run (a window for people,
 headless for scripted input) and one input device, and runs each trial:
 a start screen ("Trial 5 of 48", "Mode B", "pull the trigger to start"),
-then `study.trial_loop.run_trial`. The device is chosen by
+then `study.runtime.trial_loop.run_trial`. The device is chosen by
 ``device=`` or the ``STUDY_DEVICE`` environment variable: ``joystick``
 (default), ``keyboard`` or ``scripted``.
 
@@ -16,7 +16,7 @@ Example::
 
     STUDY_DEVICE=keyboard study run --participant P01 --db study.db
 
-    from study.teleop import make_runner
+    from study.runtime.teleop import make_runner
     runner = make_runner(device="scripted")      # headless, as fast as possible
 """
 
@@ -34,19 +34,15 @@ from threadpoolctl import threadpool_limits
 import ngsc
 from ngsc.controllers import make_controller
 from ngsc.policy import AnalyticExpert, RobotPolicy
-from ngsc.rollout import SuccessRule
-from study.devices import (
-    GoalSeeker,
-    InputDevice,
-    KeyboardDevice,
-    PygameJoystick,
-    Script,
-    ScriptedDevice,
-)
-from study.errors import Error, TrialAborted
-from study.runner import TrialOutcome, TrialRecorder, TrialSpec
-from study.scene import CameraConfig, Scene, SceneConfig, WindowClosedError
-from study.trial_loop import MESSAGE_ABORT_HINT, KeyBuffer, LoopConfig, Pacer, run_trial
+from study.devices.base import InputDevice
+from study.devices.joystick import PygameJoystick
+from study.devices.keyboard import KeyboardDevice
+from study.devices.scripted import GoalSeeker, Script, ScriptedDevice
+from study.errors import Error, TrialAborted, WindowClosedError
+from study.record.recorder import TrialOutcome, TrialRecorder
+from study.runtime.runner import TrialSpec
+from study.runtime.trial_loop import MESSAGE_ABORT_HINT, KeyBuffer, LoopConfig, Pacer, run_trial
+from study.sim.scene import Scene, SceneConfig
 
 DeviceKind = Literal["joystick", "keyboard", "scripted"]
 DEVICES: tuple[str, ...] = ("joystick", "keyboard", "scripted")
@@ -87,38 +83,13 @@ def trial_caption(spec: TrialSpec, position: tuple[int, int] | None) -> str:
     """What the screen says about where the participant is: "Trial 5 of 48" or "Practice 2 of 4".
 
     ``position`` is (n, of) among the participant's trials of the same kind
-    (practice or not); without it the schedule position is shown.
+    (practice or not, `TrialSpec.position`); without it the schedule
+    position is shown.
     """
     kind = "Practice" if spec.practice else "Trial"
     if position is None:
         return f"{kind} {spec.schedule_index} of {spec.schedule_length}"
     return f"{kind} {position[0]} of {position[1]}"
-
-
-def _position(spec: TrialSpec, recorder: TrialRecorder) -> tuple[int, int] | None:
-    """(n, of) among the participant's live trials of the same kind, read from the database."""
-    try:
-        from sqlalchemy import select
-        from sqlalchemy.orm import Session
-
-        from study import storage
-
-        with Session(recorder.engine) as session:
-            pid = session.get(storage.Trial, recorder.trial_id).participant_id  # type: ignore[union-attr]
-            rows = (
-                session.execute(
-                    select(storage.Trial.schedule_index)
-                    .where(storage.Trial.participant_id == pid)
-                    .where(storage.Trial.practice == spec.practice)
-                    .where(storage.Trial.status != "aborted")
-                )
-                .scalars()
-                .all()
-            )
-        indices = sorted(set(rows))
-        return indices.index(spec.schedule_index) + 1, len(indices)
-    except Exception:  # no database behind the recorder (tests): fall back to the schedule
-        return None
 
 
 @dataclass
@@ -196,38 +167,15 @@ class PyBulletRunner:
         )
         recorder.event("note", 0.0, f"robot policy: {policy_name}; input: {device.describe()}")
         scene.set_environment(spec.environment)
-        d = spec.display
-        scene.set_camera(
-            CameraConfig(
-                distance_m=d.camera_distance_m,
-                yaw_deg=d.camera_yaw_deg,
-                pitch_deg=d.camera_pitch_deg,
-                target_world_m=(
-                    d.camera_target_world_m[0],
-                    d.camera_target_world_m[1],
-                    d.camera_target_world_m[2],
-                ),
-            )
-        )
-        caption = trial_caption(spec, _position(spec, recorder))
+        scene.set_camera(spec.camera)
+        caption = trial_caption(spec, spec.position)
         scene.show_text("caption", f"{caption}    {spec.method_label}", line=0)
         if device.realtime and self.start_screen:
             self._start_screen(scene, device, spec)
-        config = LoopConfig(
-            rate_hz=spec.control_rate_hz,
-            timeout_s=spec.timeout_s,
-            realtime=device.realtime,
-            rule=SuccessRule(
-                grasp_radius_m=spec.task.grasp_radius_m,
-                place_radius_m=spec.task.place_radius_m,
-                timeout_s=spec.timeout_s,
-            ),
-            grasp_yaw_tolerance_rad=(
-                self.grasp_yaw_tolerance_rad
-                if self.grasp_yaw_tolerance_rad is not None
-                else spec.task.grasp_yaw_tolerance_rad
-            ),
-        )
+        rules = spec.rules
+        if self.grasp_yaw_tolerance_rad is not None:
+            rules = dataclasses.replace(rules, grasp_yaw_tolerance_rad=self.grasp_yaw_tolerance_rad)
+        config = LoopConfig(rate_hz=spec.control_rate_hz, rules=rules, realtime=device.realtime)
         outcome = run_trial(
             scene, device, controller, spec.environment, recorder, config, keys=self.keys
         )

@@ -1,8 +1,9 @@
 """The 30 Hz trial loop: read the device, run the controller, move the arm, buffer the sample.
 
-Rules of a trial (`run_trial`):
+A trial (`run_trial`) follows the task's rules (`ngsc.task`: the
+workspace clip, grasp and release on the trigger, the timeout), and:
 
-- **Input.** Every step the device gets an `~study.devices.Observation`
+- **Input.** Every step the device gets an `~study.devices.base.Observation`
   (what the participant sees) and gives the user's command and the
   trigger's edge. The first step with a non-zero command or a trigger pull
   is the first input (event ``first_input``); the trial's duration counts
@@ -11,21 +12,15 @@ Rules of a trial (`run_trial`):
   integrated into the commanded pose (clipped to the workspace), the arm
   follows it by IK and the pose it reached (forward kinematics) is what
   the controller sees next and what is logged.
-- **Grasp.** A trigger pull with the gripper centre within
-  ``rule.grasp_radius_m`` (2 cm by default; `study run` takes it from the
-  protocol's ``[task]`` table) of an object's centre attaches the nearest
-  one, right or wrong (event ``grasp``, the detail says which); with
-  nothing in reach it is only noted. Yaw alignment is not required unless
-  ``grasp_yaw_tolerance_rad`` is set (then the gripper's yaw must be within
-  it of the direction from the gripper to the object, modulo the fingers'
-  half-turn symmetry); the yaw error is in the event either way.
-- **Release.** The next pull releases (event ``release``). With the target
-  within ``rule.place_radius_m`` (2 cm) of the place's centre it is a
-  success; anywhere else the object stays where it was put down and the
-  trial goes on.
-- **Timeout.** After ``timeout_s`` of trial time the trial ends as
-  ``timeout`` (still data). The obstacle never ends a trial (no contact
-  physics); its distance is in every sample.
+- **Grasp.** A trigger pull grasps the nearest object within the grasp
+  radius, right or wrong (event ``grasp``, the detail says which and its
+  yaw error); with nothing in reach, or the yaw not aligned where the
+  rules ask for it, it is only noted.
+- **Release.** The next pull releases (event ``release``): at the place
+  with the red object it is the success; anywhere else the object stays
+  where it was put down and the trial goes on.
+- **Timeout.** After ``rules.timeout_s`` of trial time the trial ends as
+  ``timeout`` (still data).
 - **Faults.** An unplugged device pauses the trial (event ``disconnect``,
   a message on screen) until it is back (``reconnect``) or the experimenter
   presses X (`TrialAborted`, recorded with the reason). The pause button
@@ -40,7 +35,6 @@ Rules of a trial (`run_trial`):
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -48,38 +42,34 @@ from dataclasses import dataclass
 import numpy as np
 
 from ngsc.controllers import Controller, StepContext
-from ngsc.geometry import TABLE_WORKSPACE, Environment, Workspace, signed_distance
-from ngsc.rollout import SuccessRule
-from study.devices import DeviceAction, InputDevice, Observation
+from ngsc.geometry import Environment, signed_distance
+from ngsc.task import (
+    TaskRules,
+    clip_to_workspace,
+    grasp_attempt,
+    release_attempt,
+    timed_out,
+)
+from study.devices.base import DeviceAction, InputDevice, Observation
 from study.errors import TrialAborted
-from study.runner import TrialOutcome, TrialRecorder
-from study.scene import Scene
+from study.record.recorder import TrialOutcome, TrialRecorder
+from study.sim.scene import Scene
 
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """One trial's timing and task rule; metres, seconds, radians."""
+    """One trial's timing and the task's rules; seconds."""
 
     rate_hz: float = 30.0
-    timeout_s: float = 60.0
+    rules: TaskRules = TaskRules()
     #: pace at rate_hz against the wall clock (people); False: as fast as possible
     realtime: bool = True
-    rule: SuccessRule = SuccessRule()
-    #: None: any yaw grasps; else the allowed yaw error at grasp
-    grasp_yaw_tolerance_rad: float | None = None
-    workspace: Workspace = TABLE_WORKSPACE
     #: the last this long of a real-time step's wait is spun, not slept (OS sleep is coarse)
     spin_s: float = 0.0015
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {self.rate_hz}")
-        if not self.timeout_s > 0:
-            raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
-        if self.grasp_yaw_tolerance_rad is not None and not self.grasp_yaw_tolerance_rad > 0:
-            raise ValueError(
-                f"grasp_yaw_tolerance_rad must be > 0 or None, got {self.grasp_yaw_tolerance_rad}"
-            )
 
 
 class Pacer:
@@ -119,10 +109,6 @@ class KeyBuffer:
         return self.events
 
 
-def _wrap_half_turn(angle: float) -> float:
-    return (angle + math.pi / 2) % math.pi - math.pi / 2
-
-
 MESSAGE_UNPLUGGED = "Joystick unplugged: trial paused. Plug it back in to continue."
 MESSAGE_PAUSED = "Paused. Press the pause button to continue."
 MESSAGE_ABORT_HINT = "Experimenter: press X in this window to abort the trial."
@@ -160,7 +146,7 @@ def run_trial(
     wall_start = time.perf_counter()
     paused_s = 0.0
     last_wall: float | None = None
-    max_steps = math.ceil(config.timeout_s * config.rate_hz - 1e-9)
+    rules = config.rules
 
     def observe() -> Observation:
         return Observation(
@@ -242,7 +228,8 @@ def run_trial(
             goals = env.place.center[None, :]
         ctx = StepContext(goals, env.obstacle, st.phase_start)
         out = controller.step(st.pose, command, ctx)
-        st.cmd_pose[:2] = config.workspace.clip_xy(
+        st.cmd_pose[:2] = clip_to_workspace(
+            rules,
             float(st.cmd_pose[0] + out.command[0] * dt),
             float(st.cmd_pose[1] + out.command[1] * dt),
         )
@@ -264,8 +251,8 @@ def run_trial(
             done = _trigger(scene, env, recorder, config, st)
             if done:
                 return TrialOutcome("success", _duration(st))
-        if st.step >= max_steps or st.t_s + dt > config.timeout_s + 1e-9:
-            recorder.event("note", st.t_s, f"timeout after {config.timeout_s:g} s")
+        if timed_out(rules, st.step, st.t_s, config.rate_hz):
+            recorder.event("note", st.t_s, f"timeout after {rules.timeout_s:g} s")
             return TrialOutcome("timeout", _duration(st))
         if pacer is not None:
             pacer.wait()
@@ -278,41 +265,39 @@ def _duration(st: _State) -> float | None:
 def _trigger(
     scene: Scene, env: Environment, recorder: TrialRecorder, config: LoopConfig, st: _State
 ) -> bool:
-    """Grasp or release at the reached pose; True if this release is the success."""
-    rule = config.rule
+    """Grasp or release at the reached pose (`ngsc.task`); True if this release is the success."""
+    rules = config.rules
     pos = st.pose[:2]
-    if scene.held is None:
-        objects = scene.object_positions()
-        d = np.hypot(*(objects - pos).T)
-        i = int(np.argmin(d))
-        if d[i] > rule.grasp_radius_m:
+    held = scene.held
+    if held is None:
+        grasp = grasp_attempt(rules, st.pose, scene.object_positions())
+        if not grasp.in_reach:
             recorder.event(
                 "note",
                 st.t_s,
-                f"trigger with no object within {rule.grasp_radius_m * 100:g} cm"
-                f" (nearest {d[i] * 100:.1f} cm)",
+                f"trigger with no object within {rules.grasp_radius_m * 100:g} cm"
+                f" (nearest {grasp.distance_m * 100:.1f} cm)",
             )
             return False
-        approach = math.atan2(*(objects[i] - pos)[::-1]) if d[i] > 1e-9 else st.pose[2]
-        yaw_error = abs(_wrap_half_turn(st.pose[2] - approach))
-        tol = config.grasp_yaw_tolerance_rad
+        i = grasp.index
         detail = {
             "object": i,
             "target": i == env.target_index,
-            "distance_m": round(float(d[i]), 5),
-            "yaw_error_rad": round(yaw_error, 4),
+            "distance_m": round(grasp.distance_m, 5),
+            "yaw_error_rad": round(grasp.yaw_error_rad, 4),
         }
-        if tol is not None and yaw_error > tol:
+        if not grasp.aligned:
             recorder.event("note", st.t_s, "grasp refused, yaw not aligned " + json.dumps(detail))
             return False
         scene.grasp(i, pos)
         st.phase_start = pos.copy()
         recorder.event("grasp", st.t_s, json.dumps(detail))
         return False
-    index = scene.release(pos)
+    index = held
+    scene.release(pos)
     st.phase_start = pos.copy()
-    to_place = float(np.hypot(*(pos - env.place.center)))
-    success = index == env.target_index and to_place <= rule.place_radius_m
+    result = release_attempt(rules, pos, index, env.target_index, env.place.center)
+    to_place, success = result.place_distance_m, result.success
     recorder.event(
         "release",
         st.t_s,

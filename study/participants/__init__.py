@@ -1,0 +1,10 @@
+"""Simulated participants: the person at the joystick, modelled for dry-runs and CI.
+
+- `traits`: `ParticipantTraits` and `PopulationSpec`, the population they come from;
+- `view`: `ParticipantView` (what it sees) and `SimulatedInput` (what it does);
+- `behaviour`: `SimulatedParticipant`, the model itself, and why it is so;
+- `script`: `ParticipantScript`, the participant as a scripted input device.
+
+May import: `ngsc` (geometry only: a participant knows nothing of the
+robot's side), `study.devices`, `study.errors`. Nothing else of `study`.
+"""

@@ -1,0 +1,284 @@
+"""The recorder of one attempt: samples and events buffered in memory, written in one go.
+
+A trial runner calls `TrialRecorder.sample` (or `TrialRecorder.record_control`)
+once per control step and `TrialRecorder.event` for grasps, releases,
+pauses and disconnects; the session calls `TrialRecorder.finish` with the
+`TrialOutcome`, or `TrialRecorder.abort` with a reason. Either writes the
+buffer and the attempt's final state in one transaction
+(`study.record.database.write_attempt`); if that fails, the buffer is saved
+as JSON first, so nothing recorded is lost.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+import operator
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+import ngsc
+from study.errors import StorageError
+from study.record import database
+from study.record.schema import EVENT_KINDS, OUTCOMES, PHASES, SAMPLE_COLUMN_NAMES, utcnow
+
+Outcome = Literal["success", "timeout"]
+
+#: a buffered row from a column -> value mapping, in the declared column order
+_SAMPLE_ROW = operator.itemgetter(*SAMPLE_COLUMN_NAMES)
+
+
+@dataclass(frozen=True)
+class TrialOutcome:
+    """How a trial ended: ``success`` (released at the place) or ``timeout``.
+
+    ``duration_s`` runs from the first user input to the release; None if
+    the user never gave input.
+    """
+
+    outcome: Outcome
+    duration_s: float | None
+
+    def __post_init__(self) -> None:
+        if self.outcome not in OUTCOMES:
+            raise ValueError(f"outcome must be 'success' or 'timeout', got {self.outcome!r}")
+        if self.duration_s is not None and not (
+            math.isfinite(self.duration_s) and self.duration_s >= 0
+        ):
+            raise ValueError(f"duration_s must be finite and >= 0 or None, got {self.duration_s}")
+
+
+def _floats(name: str, values: Any, n: int | None) -> list[float]:
+    try:
+        if isinstance(values, np.ndarray):  # tolist: no numpy scalar per element
+            out = [float(v) for v in values.ravel().tolist()]
+        else:
+            out = [float(v) for v in values]
+    except TypeError:  # nested (a 2x2 matrix) or a numpy array of another shape
+        out = [float(v) for v in np.asarray(values, dtype=float).reshape(-1)]
+    if n is not None and len(out) != n:
+        raise ValueError(f"sample {name} needs {n} values, got {len(out)}")
+    if not all(map(math.isfinite, out)):
+        raise ValueError(f"sample {name} must be finite, got {out}")
+    return out
+
+
+class TrialRecorder:
+    """Buffers one attempt's samples and events in memory; `finish` or `abort` writes them.
+
+    Runners call `sample` and `event`. The session calls `finish` or `abort`
+    exactly once. If the database write fails, the buffer is saved as JSON
+    under ``rescue_dir`` before the error propagates, so nothing recorded is lost.
+    """
+
+    def __init__(
+        self,
+        engine: Any,
+        trial_id: int,
+        *,
+        rescue_dir: Path | None = None,
+        clock: Any = time.monotonic,
+    ) -> None:
+        self.engine = engine
+        self.trial_id = trial_id
+        self.rescue_dir = rescue_dir if rescue_dir is not None else Path("unsaved_trials")
+        #: buffered rows, tuples in `study.SAMPLE_COLUMN_NAMES` order
+        self.samples: list[tuple[Any, ...]] = []
+        self.events: list[dict[str, Any]] = []
+        self.closed = False
+        self._clock = clock
+        self._t0 = clock()
+
+    def elapsed_s(self) -> float:
+        """Seconds since the attempt started (the recorder's clock)."""
+        return float(self._clock() - self._t0)
+
+    def sample(
+        self,
+        *,
+        t_s: float,
+        phase: str,
+        pose: Sequence[float] | np.ndarray,
+        user: Sequence[float] | np.ndarray,
+        command: Sequence[float] | np.ndarray,
+        robot_action: Sequence[float] | np.ndarray | None,
+        alpha: float,
+        f_inv: Sequence[Sequence[float]] | np.ndarray,
+        beliefs: Sequence[float] | np.ndarray,
+        grasped: bool,
+        obstacle_distance_m: float,
+        loop_period_s: float | None,
+        extras: Mapping[str, float] | None = None,
+    ) -> None:
+        """Buffer one control step.
+
+        ``pose`` [x_m, y_m, yaw_rad] reached; ``user`` and ``command``
+        [vx, vy, wz] raw and executed; ``robot_action`` [vx, vy, cos, sin] or
+        None; ``f_inv`` the planar 2x2 map. Raises ValueError for a non-finite
+        value, so a bad step never reaches (and fails) the trial's write.
+        """
+        if phase not in PHASES:
+            raise ValueError(f"sample phase must be 'pick' or 'place', got {phase!r}")
+        x, y, yaw = _floats("pose", pose, 3)
+        uvx, uvy, uwz = _floats("user", user, 3)
+        cvx, cvy, cwz = _floats("command", command, 3)
+        robot = [None] * 4 if robot_action is None else _floats("robot_action", robot_action, 4)
+        fxx, fxy, _fyx, fyy = _floats("f_inv", f_inv, 4)
+        b = _floats("beliefs", beliefs, None)
+        scalars = {
+            "t_s": float(t_s),
+            "alpha": float(alpha),
+            "obstacle_distance_m": float(obstacle_distance_m),
+        }
+        period = None if loop_period_s is None else float(loop_period_s)
+        if period is not None:
+            scalars["loop_period_s"] = period
+        for name, value in scalars.items():
+            if not math.isfinite(value):
+                raise ValueError(f"sample {name} must be finite, got {value}")
+        # One row in the declared column order (`study.record.schema.SAMPLE_COLUMNS`):
+        # the write path hands it to the driver as it is.
+        self.samples.append(
+            _SAMPLE_ROW(
+                {
+                    "trial_id": self.trial_id,
+                    "step": len(self.samples),
+                    "t_s": scalars["t_s"],
+                    "phase": phase,
+                    "x_m": x,
+                    "y_m": y,
+                    "yaw_rad": yaw,
+                    "user_vx": uvx,
+                    "user_vy": uvy,
+                    "user_wz": uwz,
+                    "cmd_vx": cvx,
+                    "cmd_vy": cvy,
+                    "cmd_wz": cwz,
+                    "robot_vx": robot[0],
+                    "robot_vy": robot[1],
+                    "robot_rot_cos": robot[2],
+                    "robot_rot_sin": robot[3],
+                    "alpha": scalars["alpha"],
+                    "f_inv_xx": fxx,
+                    "f_inv_xy": fxy,
+                    "f_inv_yy": fyy,
+                    "beliefs": json.dumps(b),
+                    "extras": None
+                    if not extras
+                    else json.dumps({k: float(v) for k, v in extras.items()}),
+                    "grasped": bool(grasped),
+                    "obstacle_distance_m": scalars["obstacle_distance_m"],
+                    "loop_period_s": period,
+                }
+            )
+        )
+
+    def sample_dicts(self) -> list[dict[str, Any]]:
+        """The buffered samples as column -> value dicts."""
+        return [dict(zip(SAMPLE_COLUMN_NAMES, row, strict=True)) for row in self.samples]
+
+    def record_control(
+        self,
+        *,
+        t_s: float,
+        phase: str,
+        pose: Sequence[float] | np.ndarray,
+        output: ngsc.ControlOutput,
+        grasped: bool,
+        obstacle_distance_m: float,
+        loop_period_s: float | None,
+    ) -> None:
+        """`sample` from an `ngsc.ControlOutput` (the controller's step result)."""
+        self.sample(
+            t_s=t_s,
+            phase=phase,
+            pose=pose,
+            user=output.user_command,
+            command=output.command,
+            robot_action=output.robot_action,
+            alpha=output.alpha,
+            f_inv=output.F_inv,
+            beliefs=output.beliefs,
+            grasped=grasped,
+            obstacle_distance_m=obstacle_distance_m,
+            loop_period_s=loop_period_s,
+            extras=output.extras,
+        )
+
+    def event(self, kind: str, t_s: float | None = None, detail: str = "") -> None:
+        """Buffer an event (`study.EVENT_KINDS`) at ``t_s`` (default: now)."""
+        if kind not in EVENT_KINDS:
+            raise ValueError(f"event kind must be one of {', '.join(EVENT_KINDS)}, got {kind!r}")
+        t = self.elapsed_s() if t_s is None else float(t_s)
+        self.events.append({"trial_id": self.trial_id, "t_s": t, "kind": kind, "detail": detail})
+
+    def finish(self, outcome: TrialOutcome) -> None:
+        """Write samples, events and the outcome in one transaction: the attempt is completed."""
+        self._write(
+            {
+                "status": "completed",
+                "outcome": outcome.outcome,
+                "success": outcome.outcome == "success",
+                "duration_s": outcome.duration_s,
+                "ended_at": utcnow(),
+                "n_samples": len(self.samples),
+            }
+        )
+
+    def abort(self, reason: str, detail: str = "") -> int | None:
+        """Store the attempt as aborted with ``reason``; the id of the new planned attempt.
+
+        What the attempt buffered is stored with it.
+        """
+        self.events.append(
+            {
+                "trial_id": self.trial_id,
+                "t_s": self.elapsed_s(),
+                "kind": "abort",
+                "detail": detail or reason,
+            }
+        )
+        return self._write(
+            {
+                "status": "aborted",
+                "reason": reason,
+                "ended_at": utcnow(),
+                "n_samples": len(self.samples),
+            }
+        )
+
+    def _write(self, final: dict[str, Any]) -> int | None:
+        if self.closed:
+            raise StorageError(f"trial {self.trial_id}: the attempt was already written")
+        try:
+            new_id = database.write_attempt(
+                self.engine, self.trial_id, samples=self.samples, events=self.events, final=final
+            )
+        except Exception as e:
+            path = self._rescue(final)
+            cause = getattr(e, "orig", None) or e  # the driver's error, not the SQL and rows
+            what = " ".join(f"{type(cause).__name__}: {cause}".split())
+            raise StorageError(
+                f"trial {self.trial_id} could not be written ({what}); its data is saved in {path}"
+            ) from e
+        self.closed = True
+        return new_id
+
+    def _rescue(self, final: Mapping[str, Any]) -> Path:
+        self.rescue_dir.mkdir(parents=True, exist_ok=True)
+        stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
+        path = self.rescue_dir / f"trial-{self.trial_id}-{stamp}.json"
+        payload = {
+            "trial_id": self.trial_id,
+            "final": final,
+            "samples": self.sample_dicts(),
+            "events": self.events,
+        }
+        path.write_text(json.dumps(payload, default=str))
+        return path
