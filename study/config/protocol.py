@@ -44,7 +44,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeAlias
 
 from pydantic import Field, ValidationError, create_model, model_validator
 from pydantic import field_validator as _field_validator
@@ -198,19 +198,23 @@ def _params_model(cls: type[Any]) -> type[StrictModel]:
             raise ValueError(str(e)) from None
         return self
 
-    model: type[StrictModel] = create_model(  # type: ignore[call-overload]
-        f"{cls.__name__}Spec",
-        __base__=StrictModel,
-        __validators__={"check_ranges": model_validator(mode="after")(check)},
-        **fields,
+    validators: dict[str, Any] = {"check_ranges": model_validator(mode="after")(check)}
+    model: type[StrictModel] = create_model(
+        f"{cls.__name__}Spec", __base__=StrictModel, __validators__=validators, **fields
     )
     return model
 
 
-FisherParamsSpec = _params_model(ngsc.FisherParams)
-BeliefParamsSpec = _params_model(ngsc.BeliefParams)
-BlendingParamsSpec = _params_model(ngsc.BlendingParams)
-AvoidanceParamsSpec = _params_model(ngsc.AvoidanceParams)
+if TYPE_CHECKING:  # made at run time from ngsc's dataclasses; a StrictModel to a type checker
+    FisherParamsSpec: TypeAlias = StrictModel
+    BeliefParamsSpec: TypeAlias = StrictModel
+    BlendingParamsSpec: TypeAlias = StrictModel
+    AvoidanceParamsSpec: TypeAlias = StrictModel
+else:
+    FisherParamsSpec = _params_model(ngsc.FisherParams)
+    BeliefParamsSpec = _params_model(ngsc.BeliefParams)
+    BlendingParamsSpec = _params_model(ngsc.BlendingParams)
+    AvoidanceParamsSpec = _params_model(ngsc.AvoidanceParams)
 
 
 class Controllers(StrictModel):
@@ -219,10 +223,10 @@ class Controllers(StrictModel):
     #: "network": the trained policy shipped with ngsc (the paper's setup);
     #: "analytic": `ngsc.AnalyticExpert`
     robot_policy: Literal["network", "analytic"] = "network"
-    fisher: FisherParamsSpec = FisherParamsSpec()  # type: ignore[valid-type]
-    beliefs: BeliefParamsSpec = BeliefParamsSpec()  # type: ignore[valid-type]
-    blending: BlendingParamsSpec = BlendingParamsSpec()  # type: ignore[valid-type]
-    avoidance: AvoidanceParamsSpec = AvoidanceParamsSpec()  # type: ignore[valid-type]
+    fisher: FisherParamsSpec = FisherParamsSpec()
+    beliefs: BeliefParamsSpec = BeliefParamsSpec()
+    blending: BlendingParamsSpec = BlendingParamsSpec()
+    avoidance: AvoidanceParamsSpec = AvoidanceParamsSpec()
 
     def params(self) -> ngsc.ControllerParams:
         """The `ngsc.ControllerParams` these values describe."""

@@ -244,7 +244,7 @@ def mark_running(
             raise StorageError(f"trial {trial_id} is not planned; it cannot be started")
 
 
-def _next_attempt_values(trial: Mapping[str, Any]) -> dict[str, Any]:
+def _next_attempt_values(trial: Mapping[Any, Any]) -> dict[str, Any]:
     keep = (
         "participant_id",
         "schedule_index",
@@ -309,7 +309,10 @@ def write_attempt(
         conn.execute(update(Trial).where(Trial.id == trial_id).values(**final))
         if status == "aborted":
             new = conn.execute(insert(Trial).values(**_next_attempt_values(row)))
-            return int(new.inserted_primary_key[0])
+            key = new.inserted_primary_key
+            if key is None:  # every backend SQLAlchemy supports returns it for a single insert
+                raise StorageError(f"trial {trial_id}: the database gave no id for the new attempt")
+            return int(key[0])
     return None
 
 

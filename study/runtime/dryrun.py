@@ -288,7 +288,7 @@ def _has_study(url: str) -> bool:
             return False
         storage.check_schema(engine)
         with Session(engine) as session:
-            return session.scalar(select(func.count()).select_from(Study)) > 0
+            return (session.scalar(select(func.count()).select_from(Study)) or 0) > 0
     finally:
         engine.dispose()
 

@@ -471,34 +471,45 @@ def study_status(db: str | os.PathLike[str]) -> StudyStatus:
                 .group_by(Participant.code, Participant.protocol_hash, Trial.status, Trial.practice)
                 .order_by(Participant.code)
             ).all()
-            counts: dict[str, dict[str, Any]] = {}
+            tallies: dict[str, dict[tuple[str, bool], int]] = {}
+            hashes: dict[str, str] = {}
+            next_index: dict[str, int | None] = {}
             for code, phash, status, practice, n, first in rows:
-                c = counts.setdefault(code, {"hash": phash, "next": None})
+                tally = tallies.setdefault(code, {})
+                hashes.setdefault(code, phash)
+                next_index.setdefault(code, None)
                 key = (status, bool(practice))
-                c[key] = c.get(key, 0) + n
+                tally[key] = tally.get(key, 0) + n
                 if status in ("planned", "running"):
-                    c["next"] = first if c["next"] is None else min(c["next"], first)
+                    current = next_index[code]
+                    next_index[code] = first if current is None else min(current, first)
             participants = []
-            for code, c in counts.items():
+            for code, tally in tallies.items():
 
-                def n(status: str, practice: bool | None = None, c: dict[str, Any] = c) -> int:
+                def count(
+                    status: str,
+                    practice: bool | None = None,
+                    tally: dict[tuple[str, bool], int] = tally,
+                ) -> int:
                     if practice is None:
-                        return c.get((status, False), 0) + c.get((status, True), 0)
-                    return int(c.get((status, practice), 0))
+                        return tally.get((status, False), 0) + tally.get((status, True), 0)
+                    return tally.get((status, practice), 0)
 
                 participants.append(
                     ParticipantStatus(
                         code=code,
-                        protocol_hash=c["hash"],
-                        scheduled=n("completed", False) + n("planned", False) + n("running", False),
-                        completed=n("completed", False),
-                        practice_completed=n("completed", True),
-                        practice_scheduled=n("completed", True)
-                        + n("planned", True)
-                        + n("running", True),
-                        aborted_attempts=n("aborted"),
-                        running=n("running"),
-                        next_index=c["next"],
+                        protocol_hash=hashes[code],
+                        scheduled=count("completed", False)
+                        + count("planned", False)
+                        + count("running", False),
+                        completed=count("completed", False),
+                        practice_completed=count("completed", True),
+                        practice_scheduled=count("completed", True)
+                        + count("planned", True)
+                        + count("running", True),
+                        aborted_attempts=count("aborted"),
+                        running=count("running"),
+                        next_index=next_index[code],
                     )
                 )
             aborted = [
