@@ -3,7 +3,7 @@
 The analysis reads the database only; it never imports the simulator. Any
 SQLAlchemy URL works (``sqlite:///study.db``, ``postgresql+psycopg://...``).
 
-Tables and columns used (the schema of ``study/storage.py``):
+Tables and columns used (the schema of ``study/record/schema.py``):
 
 - ``participants``: ``id``, ``code``, ``study_id``
 - ``trials``: ``id``, ``participant_id``, ``set_index``, ``episode_index``,

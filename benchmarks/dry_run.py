@@ -5,7 +5,7 @@ Run: python benchmarks/dry_run.py [--participants 16] [--sets 3] [--workers 2]
 1. Bare PyBullet IK plus joint reset (`calculateInverseKinematics` with
    PyBullet's defaults, then resetting the 7 arm joints) along the gripper
    path of a headless trial, per step, in this process: the reference.
-2. `study.dryrun.dry_run` on protocols/ngsc_2020.toml into a fresh folder:
+2. `study.runtime.dryrun.dry_run` on protocols/ngsc_2020.toml into a fresh folder:
    16 simulated participants x (48 + 4 practice) trials on ``--workers``
    processes, then the analysis. Its wall time is the target figure; its
    per-step cost is the workers' CPU time (user + system, start-up and

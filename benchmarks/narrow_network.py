@@ -4,7 +4,7 @@ Run: OPENBLAS_NUM_THREADS=1 python benchmarks/narrow_network.py --hidden 64 --la
          --out /tmp/policy_h64.pt [--workers 2]
 
 The same pipeline and seed as `study train-policy` (demonstrations, MaxEnt
-IOC, the multi-loss training; `study.train_policy.train_policy_weights`),
+IOC, the multi-loss training; `study.cli.train_policy.train_policy_weights`),
 only the trunk's widths changed. The weights file it writes is read by the
 other benchmarks' ``--weights``: `ngsc_policy_eval.py` (autonomous success
 rate and LWR agreement), `ngsc_network_step.py` (the NG step) and

@@ -2,7 +2,7 @@
 
 Compares, in the same run and on the same database file (WAL, synchronous=FULL,
 foreign keys on), the recorder's write of a finished trial
-(`study.runner.TrialRecorder.finish`: read the trial row, insert the samples
+(`study.record.recorder.TrialRecorder.finish`: read the trial row, insert the samples
 and events through SQLAlchemy, set the outcome, one transaction) with a bare
 ``sqlite3`` ``executemany`` of the same sample rows plus its commit. The two
 alternate, so load from other work on the machine hits both alike.

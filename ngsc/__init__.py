@@ -1,7 +1,11 @@
 """Natural Gradient Shared Control (Oh, Wu, Toussaint, Mainprice, RO-MAN 2020).
 
 Pure algorithm code: arrays in, arrays out, parameters in frozen dataclasses,
-randomness from an explicit `numpy.random.Generator`. No files, GUI or database.
+randomness from an explicit `numpy.random.Generator`. No files, GUI or database,
+and nothing of `study` or `analysis`.
+
+The task's rules (`ngsc.task`) live here too, so that the autonomous rollouts
+(`ngsc.rollout`), the study's trials and its simulated participants share them.
 """
 
 from ngsc.beliefs import BeliefParams, check_beliefs, confidence, predict_beliefs

@@ -21,6 +21,7 @@ lazy import is still a dependency); only an import under ``if TYPE_CHECKING:``
 from __future__ import annotations
 
 import ast
+import itertools
 import re
 import sys
 import tomllib
@@ -110,15 +111,15 @@ def _is_type_checking(test: ast.expr) -> bool:
 def _import_nodes(
     node: ast.AST, type_checking: bool = False
 ) -> Iterator[tuple[ast.Import | ast.ImportFrom, bool]]:
-    """Every import statement under ``node``, at any depth, with whether it is type-checking only."""
+    """Every import statement under ``node``, at any depth, and whether it is type-checking only."""
     if isinstance(node, ast.Import | ast.ImportFrom):
         yield node, type_checking
         return
     if isinstance(node, ast.If) and _is_type_checking(node.test):
-        for child in node.body:
-            yield from _import_nodes(child, True)
-        for child in node.orelse:
-            yield from _import_nodes(child, type_checking)
+        for statement in node.body:
+            yield from _import_nodes(statement, True)
+        for statement in node.orelse:
+            yield from _import_nodes(statement, type_checking)
         return
     for child in ast.iter_child_nodes(node):
         yield from _import_nodes(child, type_checking)
@@ -181,10 +182,11 @@ def scan() -> Scan:
                 if not _is_project(name):
                     continue
                 target = _resolve(name)
-                found = Import(module, target or name, _rel(path), node.lineno, text)
                 if target != name:
-                    unresolved.append(found)
-                elif tc:
+                    unresolved.append(Import(module, name, _rel(path), node.lineno, text))
+                    continue
+                found = Import(module, target, _rel(path), node.lineno, text)
+                if tc:
                     type_checking.append(found)
                 else:
                     imports.append(found)
@@ -304,11 +306,13 @@ def format_cycle(cycle: list[str]) -> str:
     return " -> ".join(cycle)
 
 
-def _cycle_report(cycles: list[list[str]], edge_imports: Mapping[tuple[str, str], list[Import]]):
+def _cycle_report(
+    cycles: list[list[str]], edge_imports: Mapping[tuple[str, str], list[Import]]
+) -> str:
     lines = []
     for cycle in cycles:
         lines.append(format_cycle(cycle))
-        for a, b in zip(cycle, cycle[1:], strict=False):
+        for a, b in itertools.pairwise(cycle):
             first = edge_imports[a, b][0]
             lines.append(f"    {a} -> {b}: {first.where()}")
     return "\n".join(lines)
@@ -551,7 +555,7 @@ def test_one_float_array() -> None:
             elif type(node).__name__ == "TypeAlias":  # ``type FloatArray = ...`` (3.12)
                 targets = [getattr(node, "name")]  # noqa: B009
             if any(isinstance(t, ast.Name) and t.id == "FloatArray" for t in targets):
-                definitions.append(f"{_rel(MODULES[module])}:{node.lineno}")
+                definitions.append(f"{_rel(MODULES[module])}:{getattr(node, 'lineno', '?')}")
     assert len(definitions) == 1 and definitions[0].startswith("ngsc/types.py:"), (
         f"FloatArray must be defined once, in ngsc/types.py; defined at: {definitions}"
     )

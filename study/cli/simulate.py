@@ -51,7 +51,7 @@ def dry_run(
     """Run the whole study with simulated participants, then analyse it and print Table I.
 
     Uses the real schedule, trial runner (headless PyBullet), storage and
-    analysis; only the person is simulated (study/participants.py). Run it
+    analysis; only the person is simulated (study/participants/). Run it
     again with the same --db to resume after an interruption.
 
     Example: study dry-run --participants 4 --sets 1 --out dry-run/

@@ -118,7 +118,7 @@ class SeededShuffler:
 
 @dataclass(frozen=True)
 class ScheduledTrial:
-    """One trial of one participant's schedule (see `study.storage` for the columns)."""
+    """One trial of one participant's schedule (see `study.record.schema` for the columns)."""
 
     participant: str
     schedule_index: int

@@ -88,7 +88,7 @@ class TrialRecorder:
         self.engine = engine
         self.trial_id = trial_id
         self.rescue_dir = rescue_dir if rescue_dir is not None else Path("unsaved_trials")
-        #: buffered rows, tuples in `study.SAMPLE_COLUMN_NAMES` order
+        #: buffered rows, tuples in `study.record.schema.SAMPLE_COLUMNS` order
         self.samples: list[tuple[Any, ...]] = []
         self.events: list[dict[str, Any]] = []
         self.closed = False
@@ -212,7 +212,7 @@ class TrialRecorder:
         )
 
     def event(self, kind: str, t_s: float | None = None, detail: str = "") -> None:
-        """Buffer an event (`study.EVENT_KINDS`) at ``t_s`` (default: now)."""
+        """Buffer an event (`study.record.schema.EVENT_KINDS`) at ``t_s`` (default: now)."""
         if kind not in EVENT_KINDS:
             raise ValueError(f"event kind must be one of {', '.join(EVENT_KINDS)}, got {kind!r}")
         t = self.elapsed_s() if t_s is None else float(t_s)

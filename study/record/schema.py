@@ -38,7 +38,7 @@ which is the practice set.
     pattern `PARTICIPANT_CODE_PATTERN`, pseudonymous, never a name),
     simulated (bool), protocol_hash (the protocol the participant was
     scheduled under), method_row, environment_row (rows of the Latin
-    squares, see `study.schedule`), created_at.
+    squares, see `study.design.schedule`), created_at.
 ``trials``
     One row per attempt at a scheduled trial. id, participant_id,
     schedule_index (position in the participant's run order, practice
