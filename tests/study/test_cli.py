@@ -129,7 +129,8 @@ def test_init_simulated_participants(tmp_path) -> None:
 
 
 def test_run_without_the_teleoperation_runner_says_so(study_db, monkeypatch) -> None:
-    # An installation without the runner's module (study/runtime/teleop.py) must refuse, not fake a run.
+    # An installation without the runner's module (study/runtime/teleop.py) must refuse,
+    # not fake a run.
     monkeypatch.setitem(runner_module.RUNNERS, "pybullet", "study._absent_teleop:make_runner")
     db, _ = study_db
     result = cli.invoke(app, ["run", "--participant", "P01", "--db", str(db)])
