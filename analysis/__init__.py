@@ -10,4 +10,7 @@ Reads the database only (any SQLAlchemy URL), never the simulator.
 - `analysis.report`: `analyze(db_url, out_dir, ...)`, which writes everything.
 - `analysis.cli`: `analyze_command`, the ``study analyze`` command.
 - `analysis.synthetic`: made-up databases with the schema, for tests and benchmarks.
+
+May import: `study.record.schema` (the database's tables, which imports only
+SQLAlchemy), nothing else of `study`, and nothing of `ngsc`.
 """

@@ -20,12 +20,14 @@ from ngsc.controllers import (
     make_controller,
 )
 from ngsc.errors import (
+    DependencyNotInstalled,
     Error,
     InvalidBeliefsError,
     InvalidEnvironmentError,
     InvalidParameterError,
     InvalidStateError,
     UnknownControllerError,
+    WeightsError,
 )
 from ngsc.fisher import FisherParams, compute_fisher
 from ngsc.geometry import (
@@ -59,6 +61,7 @@ __all__ = [
     "ControlOutput",
     "ControllerParams",
     "Cylinder",
+    "DependencyNotInstalled",
     "Environment",
     "EnvironmentRules",
     "Error",
@@ -75,6 +78,7 @@ __all__ = [
     "StepContext",
     "TaskRules",
     "UnknownControllerError",
+    "WeightsError",
     "Workspace",
     "arbitration",
     "check_beliefs",

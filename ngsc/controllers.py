@@ -225,7 +225,7 @@ def default_policy() -> RobotPolicy:
     """The learned network of the paper (Section VI), loaded from the shipped weights.
 
     Imported on first use, so that DC, OA and the geometry do not pay for
-    torch; raises `ngsc.network.WeightsError` if the weights are missing or
+    torch; raises `ngsc.errors.WeightsError` if the weights are missing or
     damaged (never a silent fallback: a study must know which policy it ran).
     """
     from ngsc.network import load_default_policy

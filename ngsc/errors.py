@@ -26,3 +26,11 @@ class UnknownControllerError(Error, KeyError):
 
 class InvalidParameterError(Error, ValueError):
     """A parameter dataclass was given a value outside its range."""
+
+
+class DependencyNotInstalled(Error, ImportError):
+    """An optional dependency of a plot is missing."""
+
+
+class WeightsError(Error, ValueError):
+    """A weights file is missing, truncated, or does not match this network."""

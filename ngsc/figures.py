@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ngsc.beliefs import BeliefParams, predict_beliefs
-from ngsc.errors import Error, InvalidParameterError
+from ngsc.errors import DependencyNotInstalled, InvalidParameterError
 from ngsc.fisher import FisherParams, FisherPlan, compute_fisher
 from ngsc.geometry import Environment, signed_distance
 from ngsc.policy import RobotPolicy
@@ -27,10 +27,6 @@ from ngsc.types import FloatArray
 
 _FISHER = FisherParams()
 _BELIEFS = BeliefParams()
-
-
-class DependencyNotInstalled(Error, ImportError):
-    """An optional dependency of a plot is missing."""
 
 
 def _pyplot() -> Any:

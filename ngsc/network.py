@@ -63,7 +63,7 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-from ngsc.errors import Error, InvalidParameterError
+from ngsc.errors import InvalidParameterError, WeightsError
 from ngsc.geometry import OBSTACLE_RADIUS_M
 from ngsc.policy import STATE_DIM, check_states
 from ngsc.trajopt import Demonstration
@@ -82,10 +82,6 @@ _TABLE_COLUMNS = [0, 1, 6, 7, 4, 5]
 #: table centre and half size (m): the scale of the network's inputs
 _CENTRE_M = 0.25
 _SCALE_M = 0.25
-
-
-class WeightsError(Error, ValueError):
-    """A weights file is missing, truncated, or does not match this network."""
 
 
 @dataclass(frozen=True)

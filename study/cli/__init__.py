@@ -10,7 +10,7 @@
 
 Each command parses its options, reads and validates the protocol once,
 calls one library function, and exits with a clear code. May import
-everything of `study` and `analysis`; nothing imports it.
+everything of `ngsc`, `study` and `analysis`; nothing imports it.
 
 Exit codes: 0 done; 1 refused or failed (database state, protocol changed,
 runner missing, trial aborted); 2 bad input (invalid protocol file, a

@@ -80,7 +80,7 @@ def run(
 
     Example: study run --participant P01 --db study.db --device keyboard
     """
-    from study.runtime.runner import load_runner
+    from study.runtime.registry import load_runner
     from study.runtime.session import (
         TrialReport,
         run_participant,

@@ -5,6 +5,6 @@
 - `behaviour`: `SimulatedParticipant`, the model itself, and why it is so;
 - `script`: `ParticipantScript`, the participant as a scripted input device.
 
-May import: `ngsc` (geometry only: a participant knows nothing of the
-robot's side), `study.devices`, `study.errors`. Nothing else of `study`.
+May import: `ngsc.geometry` and `ngsc.types` (a participant knows nothing
+of the robot's side), `study.devices`, `study.errors`. Nothing else.
 """

@@ -7,5 +7,6 @@
 - `recorder`: `TrialRecorder`, an attempt's buffer, and `TrialOutcome`;
 - `export`: every table as CSV and Parquet.
 
-May import: `ngsc`, `study.errors`.
+May import: `ngsc`, `study.errors` (and `study.__version__`, written into
+a new database).
 """

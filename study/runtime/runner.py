@@ -13,25 +13,20 @@ outcome in one transaction; when the runner raises
 it stores the attempt as aborted with its reason and what it had
 buffered, and schedules the trial again.
 
-To plug in a runner, add a factory to `RUNNERS` (``"name":
-"module:callable"``); the callable takes the runner options as keywords
-and returns a `TrialRunner`. The default, ``pybullet``, is
-`study.runtime.teleop.make_runner`; ``scripted`` is
-`study.runtime.scripted.ScriptedRunner`, synthetic trials for tests.
+The runners themselves are found by name in `study.runtime.registry`,
+which imports them only when asked for, so this interface knows none of
+its implementations.
 """
 
 from __future__ import annotations
 
-import importlib
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import ngsc
 from ngsc.geometry import Environment
 from ngsc.task import TaskRules
 from study.devices.mapping import JoystickMapping
-from study.errors import RunnerNotInstalledError
 from study.record.recorder import TrialOutcome, TrialRecorder
 from study.sim.camera import Camera
 
@@ -86,47 +81,3 @@ class TrialRunner(Protocol):
     def run(self, spec: TrialSpec, recorder: TrialRecorder) -> TrialOutcome: ...
 
     def close(self) -> None: ...
-
-
-#: Runner factories by name: "module:callable" (imported when asked for) or a callable.
-#: The callable takes keyword options and returns a `TrialRunner`.
-RUNNERS: dict[str, str | Callable[..., TrialRunner]] = {
-    "pybullet": "study.runtime.teleop:make_runner",
-    "scripted": "study.runtime.scripted:ScriptedRunner",
-}
-
-DEFAULT_RUNNER = "pybullet"
-
-
-def load_runner(name: str = DEFAULT_RUNNER, **options: Any) -> TrialRunner:
-    """The trial runner called ``name``, built with ``options``.
-
-    Raises `RunnerNotInstalledError` if its module is not available.
-    """
-    try:
-        target = RUNNERS[name]
-    except KeyError:
-        raise RunnerNotInstalledError(
-            f"unknown trial runner {name!r}; known: {', '.join(RUNNERS)}"
-        ) from None
-    if callable(target):
-        return _checked(target(**options), name)
-    module_name, _, attr = target.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as e:
-        if e.name == module_name:
-            raise RunnerNotInstalledError(
-                f"the {name} teleoperation runner is not installed yet ({module_name} is missing;"
-                " it comes with the teleoperation issue); nothing was run"
-            ) from None
-        raise RunnerNotInstalledError(
-            f"the {name} runner needs {e.name}, which is not installed (pip install {e.name})"
-        ) from None
-    return _checked(getattr(module, attr)(**options), name)
-
-
-def _checked(runner: Any, name: str) -> TrialRunner:
-    if not isinstance(runner, TrialRunner):
-        raise RunnerNotInstalledError(f"runner {name!r} did not give a TrialRunner: {runner!r}")
-    return runner

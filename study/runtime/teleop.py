@@ -1,6 +1,6 @@
 """The PyBullet teleoperation runner behind ``study run``: scene, device, controller, trial loop.
 
-`make_runner` is the ``pybullet`` entry of `study.runtime.runner.RUNNERS`. It
+`make_runner` is the ``pybullet`` entry of `study.runtime.registry.RUNNERS`. It
 opens one PyBullet client for the whole run (a window for people,
 headless for scripted input) and one input device, and runs each trial:
 a start screen ("Trial 5 of 48", "Mode B", "pull the trigger to start"),

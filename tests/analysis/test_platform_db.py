@@ -12,7 +12,7 @@ import pytest
 from analysis.errors import AnalysisWarning
 from analysis.report import Exclusion, analyze
 from study.config import protocol
-from study.runtime import runner as runners
+from study.runtime import registry as runners
 from study.runtime import session
 from tests.analysis.conftest import files_under, report_links
 from tests.study.conftest import run_scheduled

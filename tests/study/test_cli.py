@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from study import errors
 from study.cli import app
 from study.design.schedule import build_schedule
-from study.runtime import runner as runner_module
+from study.runtime import registry as runner_module
 from study.runtime.scripted import ScriptedRunner
 from tests.study.conftest import PAPER_PROTOCOL, mutate
 

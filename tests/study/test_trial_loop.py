@@ -249,7 +249,7 @@ def test_policy_choice_falls_back_to_the_analytic_expert_with_a_message(monkeypa
         assert name == "network" and not isinstance(policy, ngsc.AnalyticExpert)
 
     def missing():
-        raise network.WeightsError("policy weights file x does not exist")
+        raise ngsc.errors.WeightsError("policy weights file x does not exist")
 
     monkeypatch.setattr(network, "load_default_policy", missing)
     messages: list[str] = []
