@@ -80,7 +80,9 @@ def run_tree(tree: Path, out: Path, workers: int) -> tuple[float, str, str, int]
     args += ["--out", str(out), "--workers", str(workers), "--no-analysis"]
     protocol = tree / "protocols" / "ngsc_2020.toml"
     args += ["--protocol", str(protocol)]
-    subprocess.run(args, env=env, check=True, cwd=out.parent, capture_output=True)
+    done = subprocess.run(args, env=env, cwd=out.parent, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"{tree}: the dry-run failed ({done.returncode}):\n{done.stderr[-3000:]}")
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     samples, trials, steps = sample_hash(out / "study.db")

@@ -260,3 +260,50 @@ def test_the_generic_sqlalchemy_path_writes_the_same_rows(study_db, monkeypatch)
             ).all()
         written[fast] = [tuple(r)[1:] for r in rows]
     assert written[True] == written[False] and len(written[True]) == 20
+
+
+def test_one_declaration_gives_the_table_the_recorder_row_and_the_parquet_schema(
+    study_db, tmp_path
+) -> None:
+    """`schema.SAMPLE_COLUMNS` / `EVENT_COLUMNS` are the columns everywhere they appear."""
+    import pyarrow.parquet as pq
+    import sqlalchemy
+
+    from study.record.export import export_database
+
+    db, _ = study_db
+    engine = database.open_engine(db)
+    names = [c["name"] for c in sqlalchemy.inspect(engine).get_columns("samples")]
+    assert tuple(names) == schema.SAMPLE_COLUMN_NAMES
+    events = [c["name"] for c in sqlalchemy.inspect(engine).get_columns("events")]
+    assert tuple(events) == schema.EVENT_COLUMN_NAMES
+    nullable = {c["name"]: c["nullable"] for c in sqlalchemy.inspect(engine).get_columns("samples")}
+    # primary-key columns are NOT NULL either way
+    assert nullable == {c.name: c.nullable for c in schema.SAMPLE_COLUMNS}
+    trial = _first_trial(engine)
+    database.mark_running(
+        engine, trial.id, runner="test", protocol_hash=_hash(engine), started_at=schema.utcnow()
+    )
+    rec = TrialRecorder(engine, trial.id)
+    _sample(rec, 0)
+    rec.event("grasp", 0.5, "detail")
+    # the buffered row is in the declared order: the dict view names every column once
+    (row,) = rec.sample_dicts()
+    assert tuple(row) == schema.SAMPLE_COLUMN_NAMES and row["trial_id"] == trial.id
+    rec.finish(TrialOutcome("success", 0.1))
+    engine.dispose()
+    export_database(db, tmp_path / "export", formats=("parquet",))
+    samples = pq.read_schema(tmp_path / "export" / "samples.parquet")
+    assert tuple(samples.names) == schema.SAMPLE_COLUMN_NAMES
+
+    def arrow(sql_type) -> str:
+        for kind, name in ((sqlalchemy.Boolean, "bool"), (sqlalchemy.Integer, "int64")):
+            if isinstance(sql_type, kind):
+                return name
+        return "double" if isinstance(sql_type, sqlalchemy.Float) else "string"
+
+    for spec, field in zip(schema.SAMPLE_COLUMNS, samples, strict=True):
+        assert str(field.type) == arrow(spec.type), (spec.name, field.type)
+    assert tuple(pq.read_schema(tmp_path / "export" / "events.parquet").names) == (
+        schema.EVENT_COLUMN_NAMES
+    )
