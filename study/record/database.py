@@ -223,8 +223,17 @@ def mark_running(
     started_at: dt.datetime,
     timeout_s: float | None = None,
     control_rate_hz: float | None = None,
+    station: Mapping[str, Any] | None = None,
 ) -> None:
-    """Turn a planned attempt into a running one and commit at once (visible to a crash)."""
+    """Turn a planned attempt into a running one and commit at once (visible to a crash).
+
+    ``station`` holds where and how it runs: any of the ``trials`` columns
+    ``device``, ``simulated_input``, ``screen_px``, ``window_px``.
+    """
+    extra = dict(station or {})
+    unknown = set(extra) - {"device", "simulated_input", "screen_px", "window_px"}
+    if unknown:
+        raise ValueError(f"unknown station fields: {', '.join(sorted(unknown))}")
     with engine.begin() as conn:
         result = conn.execute(
             update(Trial)
@@ -238,6 +247,7 @@ def mark_running(
                 control_rate_hz=control_rate_hz,
                 host=socket.gethostname(),
                 pid=os.getpid(),
+                **extra,
             )
         )
         if result.rowcount != 1:

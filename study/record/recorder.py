@@ -35,15 +35,37 @@ _SAMPLE_ROW = operator.itemgetter(*SAMPLE_COLUMN_NAMES)
 
 
 @dataclass(frozen=True)
+class LoopTiming:
+    """How well a real-time attempt kept the protocol's rate (``trials`` columns of that name)."""
+
+    #: control steps per second of trial time (pauses excluded)
+    achieved_rate_hz: float
+    #: the lowest rate over any one-second window of the attempt
+    min_rate_hz: float
+    #: steps whose measured period exceeded 1.5 times the protocol's
+    overruns: int
+
+    def __post_init__(self) -> None:
+        for name in ("achieved_rate_hz", "min_rate_hz"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if self.overruns < 0:
+            raise ValueError(f"overruns must be >= 0, got {self.overruns}")
+
+
+@dataclass(frozen=True)
 class TrialOutcome:
     """How a trial ended: ``success`` (released at the place) or ``timeout``.
 
     ``duration_s`` runs from the first user input to the release; None if
-    the user never gave input.
+    the user never gave input. ``timing`` is the loop's timing of a
+    real-time attempt, None where the loop is not paced (scripted input).
     """
 
     outcome: Outcome
     duration_s: float | None
+    timing: LoopTiming | None = None
 
     def __post_init__(self) -> None:
         if self.outcome not in OUTCOMES:
@@ -228,6 +250,15 @@ class TrialRecorder:
                 "duration_s": outcome.duration_s,
                 "ended_at": utcnow(),
                 "n_samples": len(self.samples),
+                **(
+                    {}
+                    if outcome.timing is None
+                    else {
+                        "achieved_rate_hz": outcome.timing.achieved_rate_hz,
+                        "min_rate_hz": outcome.timing.min_rate_hz,
+                        "overruns": outcome.timing.overruns,
+                    }
+                ),
             }
         )
 

@@ -54,7 +54,17 @@ which is the practice set.
     NULL if there was none), n_samples, timeout_s, control_rate_hz,
     controller_seed, runner (name of the trial runner; ``scripted`` marks
     synthetic test data), protocol_hash (the protocol the attempt ran
-    under), host, pid (the process that ran it).
+    under), host, pid (the process that ran it). Since schema version 2,
+    where and how the attempt ran: device (the input device, as the runner
+    describes it: ``joystick 'Logitech Extreme 3D'``, ``keyboard``,
+    ``scripted``, ``simulated participant``), simulated_input (bool: the
+    input was a script or a simulated participant, not a person),
+    screen_px and window_px (``WIDTHxHEIGHT`` of the station's screen and
+    of the participant's window; NULL headless), and the loop's timing of a
+    completed real-time attempt: achieved_rate_hz (control steps per second
+    of trial time), min_rate_hz (the lowest rate over any one-second
+    window), overruns (steps whose measured period exceeded 1.5 times the
+    protocol's); NULL where the loop is not paced in real time.
 
     Invariants: an aborted attempt is followed by a new ``planned`` row for
     the same schedule_index with attempt + 1, so a finished study has every
@@ -119,7 +129,8 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeEngine
 
 #: Bump on any change of tables or columns; `open_engine` refuses other versions.
-SCHEMA_VERSION = 1
+#: 2: trials gained device, simulated_input, screen_px, window_px and the loop's timing.
+SCHEMA_VERSION = 2
 
 #: ``P`` + 2-3 digits for a person, ``S`` + 2-3 digits for a simulated participant.
 PARTICIPANT_CODE_PATTERN = r"^[PS]\d{2,3}$"
@@ -252,6 +263,13 @@ class Trial(Base):
     protocol_hash: Mapped[str | None] = mapped_column(ForeignKey("protocols.hash"))
     host: Mapped[str | None] = mapped_column(String(255))
     pid: Mapped[int | None] = mapped_column(Integer)
+    device: Mapped[str | None] = mapped_column(String(128))
+    simulated_input: Mapped[bool | None] = mapped_column(Boolean)
+    screen_px: Mapped[str | None] = mapped_column(String(32))
+    window_px: Mapped[str | None] = mapped_column(String(32))
+    achieved_rate_hz: Mapped[float | None] = mapped_column(Float)
+    min_rate_hz: Mapped[float | None] = mapped_column(Float)
+    overruns: Mapped[int | None] = mapped_column(Integer)
 
 
 @dataclass(frozen=True)

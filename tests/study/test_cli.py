@@ -231,10 +231,10 @@ def test_status_refuses_missing_and_other_version_databases(study_db, tmp_path) 
     assert "no study database" in result.stderr
     db, _ = study_db
     with sqlite3.connect(db) as conn:
-        conn.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
+        conn.execute("UPDATE meta SET value = '999' WHERE key = 'schema_version'")
     result = cli.invoke(app, ["status", "--db", str(db)])
     assert result.exit_code == 1
-    assert "has schema version 2" in result.stderr
+    assert "has schema version 999" in result.stderr
     assert "Traceback" not in result.output
 
 

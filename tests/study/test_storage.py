@@ -58,7 +58,9 @@ def test_other_schema_version_is_refused(study_db) -> None:
     db, _ = study_db
     with sqlite3.connect(db) as conn:
         conn.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
-    with pytest.raises(SchemaVersionError, match=r"schema version 99.*reads version 1"):
+    with pytest.raises(
+        SchemaVersionError, match=rf"schema version 99.*reads version {schema.SCHEMA_VERSION}"
+    ):
         database.open_engine(db)
 
 
