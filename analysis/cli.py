@@ -9,7 +9,8 @@ Use::
 
     study analyze --db study.db --out report/ --by-set --by-environment \\
         --exclude-participant "P07=did not follow the instructions" \\
-        --exclude-trial "123=joystick fault noted by the experimenter"
+        --exclude-trial "123=joystick fault noted by the experimenter" \\
+        --slow-trials exclude
 """
 
 from __future__ import annotations
@@ -79,6 +80,15 @@ def analyze_command(
             "--failures", help="Timed-out trials in the metrics: exclude (default) or include."
         ),
     ] = "exclude",
+    slow_trials: Annotated[
+        str,
+        typer.Option(
+            "--slow-trials",
+            help="Trials whose loop ran under 90 % of the protocol's rate over some second"
+            " (the robot moved slower than commanded): keep (default; listed and flagged in"
+            " the report) or exclude (left out of the metrics, still listed).",
+        ),
+    ] = "keep",
     missing: Annotated[
         str,
         typer.Option(
@@ -98,6 +108,8 @@ def analyze_command(
     Example: study analyze --db study.db --out report/ --by-set
 
     A pilot or a study in progress: study analyze --db study.db --exclude-not-run
+
+    Without the trials whose loop ran slow: study analyze --db study.db --slow-trials exclude
     """
     # Imported here: pandas, statsmodels, pingouin and matplotlib take seconds
     # to import, which every other `study` command would otherwise pay.
@@ -117,6 +129,7 @@ def analyze_command(
                 exclusions=exclusions,
                 exclude_not_run=exclude_not_run,
                 failures=failures,  # type: ignore[arg-type]
+                slow_trials=slow_trials,  # type: ignore[arg-type]
                 missing=missing,  # type: ignore[arg-type]
                 progress=progress,
                 figures=figures,

@@ -14,7 +14,10 @@ Tables and columns used (the schema of ``study/record/schema.py``):
 - ``environments``: ``study_id``, ``name``, ``spec`` (JSON text)
 
 Read when present, for the report's provenance: ``trials.runner``,
-``trials.protocol_hash``, ``participants.simulated``,
+``trials.protocol_hash``, the loop's timing (``trials.control_rate_hz``,
+``achieved_rate_hz``, ``min_rate_hz``, ``overruns``; NaN where NULL),
+``participants.simulated``, where each attempt ran (``trials.device``,
+``simulated_input``, ``host``, ``screen_px``, ``window_px``),
 ``participants.protocol_hash``, and the ``protocols`` table (``hash``,
 ``name``, ``version``, ``source_path``). Extra columns are ignored.
 
@@ -69,6 +72,17 @@ TRIAL_OPTIONAL_COLUMNS: tuple[str, ...] = (
     "n_samples",
     "runner",
     "protocol_hash",
+    # the loop's timing (schema version 2); NULL for scripted input and older databases
+    "control_rate_hz",
+    "achieved_rate_hz",
+    "min_rate_hz",
+    "overruns",
+    # where and how each attempt ran (schema version 2), for the report's provenance
+    "device",
+    "simulated_input",
+    "host",
+    "screen_px",
+    "window_px",
 )
 SAMPLE_COLUMNS: tuple[str, ...] = (
     "trial_id",
@@ -203,7 +217,12 @@ def load_study(
         participants["simulated"] = _to_bool(participants["simulated"])
     trials["practice"] = _to_bool(trials["practice"])
     trials["success"] = _to_bool(trials["success"])
+    if "simulated_input" in trials:  # NULL (not run yet, older databases) stays NA
+        trials["simulated_input"] = _to_bool(trials["simulated_input"])
     trials["duration_s"] = pd.to_numeric(trials["duration_s"], errors="coerce").astype(float)
+    for column in ("control_rate_hz", "achieved_rate_hz", "min_rate_hz", "overruns"):
+        if column in trials:  # NULL (scripted input, older databases) is NaN
+            trials[column] = pd.to_numeric(trials[column], errors="coerce").astype(float)
     study_of = participants.set_index("id")["study_id"]
     trials["study_id"] = trials["participant_id"].map(study_of)
 

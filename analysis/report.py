@@ -12,7 +12,13 @@ What is analysed: completed, non-practice trials. Aborted attempts
 running trials are counted as not run. Failed trials (timeouts) are counted
 per method and, by default (``failures="exclude"``), left out of the four
 continuous metrics, whose values at a timeout measure the time limit rather
-than the method; ``failures="include"`` keeps them. Every participant in
+than the method; ``failures="include"`` keeps them. Slow trials, whose
+real-time loop ran under 90 % of the protocol's rate over some second
+(``trials.min_rate_hz < 0.9 * control_rate_hz``: the robot moved slower than
+commanded, so their durations are too long), are listed with their rates and,
+by default (``slow_trials="keep"``), kept in the metrics and flagged;
+``slow_trials="exclude"`` leaves them out of the four metrics. Trials
+without timing (scripted input, older databases) are never slow. Every participant in
 the database is expected under every method: an empty participant x method
 cell is never dropped silently (see :mod:`analysis.stats`). Exclusions are
 explicit, with a reason, and listed in the report.
@@ -39,6 +45,17 @@ from analysis.stats import MISSING_POLICIES, MetricStats, MissingPolicy, analyse
 
 FailurePolicy = Literal["exclude", "include"]
 FAILURE_POLICIES: tuple[str, ...] = ("exclude", "include")
+SlowPolicy = Literal["keep", "exclude"]
+SLOW_POLICIES: tuple[str, ...] = ("keep", "exclude")
+#: a trial is slow when its lowest one-second loop rate is under this fraction of
+#: its control rate (the platform's threshold, `study.runtime.trial_loop.SLOW_FRACTION`)
+SLOW_FRACTION = 0.9
+_TIMING_COLUMNS: tuple[str, ...] = (
+    "control_rate_hz",
+    "achieved_rate_hz",
+    "min_rate_hz",
+    "overruns",
+)
 METHOD_ORDER: tuple[str, ...] = ("DC", "NG", "LB", "OA")
 
 
@@ -108,6 +125,7 @@ def analyze(
     progress: bool = False,
     figures: bool = True,
     echo: Callable[[str], None] | None = None,
+    slow_trials: SlowPolicy = "keep",
 ) -> AnalysisResult:
     """Analyse the study in ``db_url`` and write the report into ``out_dir``; return the result.
 
@@ -117,7 +135,9 @@ def analyze(
     ``by_set/`` and ``by_environment/`` breakdowns, and ``report.md`` linking
     exactly these files (``figures=False`` skips the PNGs). ``exclude_not_run``
     leaves out the participants with no completed trial yet (a pilot, a study
-    in progress), each listed as an exclusion with that reason. Warnings (missing
+    in progress), each listed as an exclusion with that reason. ``slow_trials``
+    keeps (default) or leaves out of the metrics the trials whose loop ran slow
+    (module docstring); either way they are listed. Warnings (missing
     cells, exclusions, data checks) go to ``echo`` (e.g. ``typer.echo``), to
     :mod:`warnings`, and into report.md.
     """
@@ -125,6 +145,8 @@ def analyze(
         raise InvalidOptionError(f"failures must be one of {FAILURE_POLICIES}, got {failures!r}")
     if missing not in MISSING_POLICIES:
         raise InvalidOptionError(f"missing must be one of {MISSING_POLICIES}, got {missing!r}")
+    if slow_trials not in SLOW_POLICIES:
+        raise InvalidOptionError(f"slow_trials must be one of {SLOW_POLICIES}, got {slow_trials!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     say = echo or (lambda _msg: None)
@@ -149,9 +171,20 @@ def analyze(
             ),
         ]
     metrics, subjects = _apply_exclusions(metrics, subjects, study, exclusions)
+    metrics = _with_timing(metrics, study)
     metrics["used"] = metrics["excluded_reason"].isna()
     if failures == "exclude":
         metrics["used"] &= metrics["success"]
+    slow_kept = metrics["used"] & metrics["slow"]
+    if slow_trials == "exclude":
+        metrics["used"] &= ~metrics["slow"]
+    elif slow_kept.any():
+        notes.append(
+            f"{int(slow_kept.sum())} analysed trial(s) ran slow (the loop under "
+            f"{SLOW_FRACTION:.0%} of the protocol's rate over some second, so the robot moved "
+            "slower than commanded and the duration is too long); kept in the metrics "
+            "(policy: keep), listed under Loop timing; `--slow-trials exclude` leaves them out"
+        )
     no_samples = metrics["used"] & (metrics["n_samples"] == 0)
     if no_samples.any():
         notes.append(
@@ -221,7 +254,7 @@ def analyze(
     report_path = out / "report.md"
     text = _report_text(
         study, metrics, cell_means, table, stats, breakdowns, files, notes, exclusions,
-        failures, missing, levels, out,
+        failures, missing, levels, out, slow_trials,
     )  # fmt: skip
     _write(report_path, text)
     say(f"Wrote {len(files) + 1} files to {out} (see {report_path})")
@@ -236,6 +269,77 @@ def analyze(
         stats=stats,
         breakdowns=breakdowns,
     )
+
+
+def _with_timing(metrics: pd.DataFrame, study: StudyData) -> pd.DataFrame:
+    """``metrics`` with each trial's schedule index, loop timing and ``slow`` flag.
+
+    The timing columns are NaN where the database has none (scripted input,
+    older databases); such trials are never slow.
+    """
+    t = study.trials.set_index("trial_id")
+    out = metrics.copy()
+    for column in ("schedule_index", *_TIMING_COLUMNS):
+        if column in t and column not in out:
+            out[column] = out["trial_id"].map(t[column]).astype(float)
+        elif column not in out:
+            out[column] = np.nan
+    out["slow"] = (out["min_rate_hz"] < SLOW_FRACTION * out["control_rate_hz"]).fillna(False)
+    out["slow"] = out["slow"].astype(bool)
+    return out
+
+
+def _loop_timing(metrics: pd.DataFrame, slow_trials: str) -> list[str]:
+    """Report lines: the slow trials with their rates, and the policy applied to them."""
+    timed = metrics[metrics["min_rate_hz"].notna()]
+    slow = metrics[metrics["slow"]]
+    lines = ["## Loop timing", ""]
+    if timed.empty:
+        lines += [
+            "No analysed trial has loop timing (scripted input or a database from before "
+            "schema version 2): none can be flagged as slow.",
+            "",
+        ]
+        return lines
+    lines.append(
+        f"{len(timed)} of the {len(metrics)} analysed trials ran in real time with timing: "
+        f"achieved rate median {timed['achieved_rate_hz'].median():.1f} Hz, lowest "
+        f"one-second rate {timed['min_rate_hz'].min():.1f} Hz, "
+        f"{int(timed['overruns'].sum())} overrun(s) in all (steps longer than 1.5 periods)."
+    )
+    lines.append("")
+    treatment = (
+        "kept in the four metrics and flagged here (policy: keep)"
+        if slow_trials == "keep"
+        else "left out of the four metrics (policy: exclude); they still count in the success rate"
+    )
+    lines.append(
+        f"Slow trials (the lowest one-second rate under {SLOW_FRACTION:.0%} of the "
+        f"protocol's): {len(slow)}, {treatment}."
+    )
+    lines.append("")
+    if len(slow):
+        rows = pd.DataFrame(
+            {
+                "participant": slow["participant"].astype(str),
+                "trial": slow["schedule_index"].map(lambda v: _num(v, 0)),
+                "trial id": slow["trial_id"].astype(str),
+                "method": slow["method"].astype(str),
+                "environment": slow["environment"].astype(str),
+                "protocol Hz": slow["control_rate_hz"].map(lambda v: f"{v:g}"),
+                "achieved Hz": slow["achieved_rate_hz"].map(lambda v: _num(v, 1)),
+                "lowest 1 s Hz": slow["min_rate_hz"].map(lambda v: _num(v, 1)),
+                "overruns": slow["overruns"].map(lambda v: _num(v, 0)),
+                "used": slow["used"].map(lambda v: "yes" if v else "no"),
+            }
+        )
+        lines += [
+            "`trial` is the participant's schedule index (as in `study status`).",
+            "",
+            cast(str, rows.to_markdown(index=False, disable_numparse=True)),
+            "",
+        ]
+    return lines
 
 
 def _merge_metric_notes(stats: dict[str, MetricStats]) -> list[str]:
@@ -295,13 +399,32 @@ def _integrity_notes(study: StudyData, metrics: pd.DataFrame) -> list[str]:
 
 
 def _provenance(study: StudyData, metrics: pd.DataFrame) -> list[str]:
-    """Report lines: where the analysed data came from (protocol, people or simulated, software)."""
+    """Report lines: where the analysed data came from (protocol, people or simulated, software).
+
+    People vs simulated is ``participants.simulated``: the S codes of a
+    dry-run, and a person's code (P01) as soon as one of its trials ran with
+    simulated input (``study run --allow-scripted``), so a script's trials
+    never count as a person's. Per trial, ``trials.simulated_input`` says
+    which trials had simulated input, ``trials.device`` with what, and
+    ``host``, ``screen_px``, ``window_px`` on which station.
+    """
     lines = ["## Provenance", ""]
     mask = _simulated(study)
     if mask is not None:
         simulated = int(mask.sum())
         people = len(mask) - simulated
-        lines.append(f"- Participants: {_people(people)}, {simulated} simulated (`study dry-run`).")
+        lines.append(
+            f"- Participants: {_people(people)}, {simulated} simulated (S codes of `study "
+            "dry-run` or `study init --simulated`, and person's codes whose input was "
+            "simulated)."
+        )
+        codes = study.participants["code"].astype(str)
+        scripted_people = sorted(codes[mask & codes.str.startswith("P")])
+        if scripted_people:
+            lines.append(
+                "- **Person's codes run with simulated input (`study run --allow-scripted`), "
+                f"counted as simulated, not as people: {', '.join(scripted_people)}.**"
+            )
         if simulated and not people:
             lines.append(
                 "- **Every participant is simulated: these numbers describe the simulated "
@@ -309,6 +432,7 @@ def _provenance(study: StudyData, metrics: pd.DataFrame) -> list[str]:
             )
     t = study.trials.set_index("trial_id")
     analysed = t.loc[metrics["trial_id"]]
+    lines += _input_provenance(analysed)
     if "runner" in analysed:
         runners = analysed["runner"].fillna("unknown").value_counts().sort_index()
         lines.append(
@@ -329,6 +453,74 @@ def _provenance(study: StudyData, metrics: pd.DataFrame) -> list[str]:
     lines.append(f"- Analysis: ngsc-study {_software_version()}.")
     lines.append("")
     return lines
+
+
+def _input_provenance(analysed: pd.DataFrame) -> list[str]:
+    """Report lines: which analysed trials had simulated input, their devices and stations."""
+    lines: list[str] = []
+    n = len(analysed)
+    if "simulated_input" in analysed:
+        sim = analysed["simulated_input"]
+        recorded = sim.notna()
+        is_sim = sim.fillna(False).astype(bool)
+        n_sim, n_person = int(is_sim.sum()), int((recorded & ~is_sim).sum())
+        unknown = n - int(recorded.sum())
+        lines.append(
+            f"- Input of the {n} analysed trial(s): {n_person} by a person, {n_sim} simulated"
+            " (`trials.simulated_input`)"
+            + (f", {unknown} not recorded (before schema version 2)" if unknown else "")
+            + "."
+        )
+        if n_sim:
+            parts = []
+            for code, rows in analysed[is_sim].groupby("participant", sort=True):
+                of = int((analysed["participant"] == code).sum())
+                if "schedule_index" in rows:
+                    which = _ranges(rows["schedule_index"].dropna().astype(int).tolist())
+                    parts.append(f"{code} ({len(rows)} of {of}: trials {which})")
+                else:
+                    parts.append(f"{code} ({len(rows)} of {of})")
+            lines.append("- Trials with simulated input: " + "; ".join(parts) + ".")
+    if "device" in analysed:
+        devices = analysed["device"].fillna("not recorded").value_counts().sort_index()
+        lines.append(
+            "- Input devices of the analysed trials: "
+            + ", ".join(f"{name} ({k})" for name, k in devices.items())
+            + "."
+        )
+    station_columns = [c for c in ("host", "screen_px", "window_px") if c in analysed]
+    if "host" in station_columns:
+        described = analysed[station_columns].apply(_station_text, axis=1)
+        counts = described.value_counts().sort_index()
+        lines.append(
+            "- Stations of the analysed trials: "
+            + "; ".join(f"{where} ({k})" for where, k in counts.items())
+            + "."
+        )
+    return lines
+
+
+def _station_text(row: pd.Series) -> str:
+    def value(column: str) -> str | None:
+        v = row.get(column)
+        return None if v is None or pd.isna(v) else str(v)
+
+    host, screen, window = value("host"), value("screen_px"), value("window_px")
+    name = "host not recorded" if host is None else f"host {host}"
+    if screen is None and window is None:
+        return f"{name}, no window (headless)"
+    return f"{name}, screen {screen or 'unknown'}, window {window or 'unknown'}"
+
+
+def _ranges(values: list[int]) -> str:
+    """``[5, 6, 7, 9]`` as ``5-7, 9``."""
+    runs: list[list[int]] = []
+    for v in sorted(set(values)):
+        if runs and v == runs[-1][1] + 1:
+            runs[-1][1] = v
+        else:
+            runs.append([v, v])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
 
 
 def _simulated(study: StudyData) -> pd.Series | None:
@@ -550,6 +742,7 @@ def _report_text(
     missing: str,
     levels: list[str],
     out: Path,
+    slow_trials: str = "keep",
 ) -> str:
     t = study.trials
     main = t[~t["practice"].fillna(False).astype(bool)]
@@ -575,6 +768,7 @@ def _report_text(
         completed=("trial_id", "size"),
         success=("success", "sum"),
         timeout=("timeout", "sum"),
+        slow=("slow", "sum"),
         used=("used", "sum"),
     )
     counts["aborted_attempts"] = aborted.groupby("method").size()
@@ -614,7 +808,8 @@ def _report_text(
             lines.append(f"- {ex.kind} {ex.target}: {ex.reason} ({n} trial(s) excluded)")
     else:
         lines.append("None.")
-    lines += ["", "## Warnings", ""]
+    lines += ["", *_loop_timing(metrics, slow_trials)]
+    lines += ["## Warnings", ""]
     lines += [f"> **Warning:** {n}\n" for n in notes] if notes else ["None."]
     lines += [
         "",

@@ -102,6 +102,8 @@ def _pingouin_quiet() -> Iterator[None]:
         warnings.filterwarnings("ignore", message="The inplace keyword")
         warnings.filterwarnings("ignore", message="x and y are equals")
         warnings.filterwarnings("ignore", category=RuntimeWarning, module="pingouin")
+        # one participant (a pilot): no degrees of freedom; the tables say so
+        warnings.filterwarnings("ignore", message="Degrees of freedom <= 0")
         with np.errstate(invalid="ignore", divide="ignore"):
             yield
 
@@ -203,6 +205,16 @@ def rm_anova(
             f"missing: {describe_missing(cells, within, subject)}"
         )
     frame = data[[subject, within, dv]].astype({within: str})
+    if frame[subject].nunique() < 2:  # pingouin divides by zero (a pilot of one person)
+        row = _empty_row(dv, "rm_anova")
+        row.update(
+            status="undefined",
+            n_subjects=int(frame[subject].nunique()),
+            df1=float(frame[within].nunique() - 1),
+            df2=0.0,
+            note="F is undefined: the ANOVA needs at least two participants",
+        )
+        return pd.DataFrame([row], columns=list(ANOVA_COLUMNS))
     if no_within_variation(frame, dv, within, subject):
         row = _empty_row(dv, "rm_anova")
         row.update(
@@ -356,7 +368,9 @@ def pairwise(
         both = wide[[a, b]].dropna()
         t_value = float(r["T"]) if "T" in r and pd.notna(r["T"]) else np.nan
         note = ""
-        if not np.isfinite(t_value):
+        if len(both) < 2:
+            note = "no test: fewer than two participants have both methods"
+        elif not np.isfinite(t_value):
             # pingouin gives no t when the paired differences are all zero.
             note = "no test: the two methods have identical values"
         rows.append(

@@ -1,7 +1,8 @@
 """Errors raised by `study`: one root, a small subclass per kind of problem.
 
-The CLI maps them to exit codes: `ProtocolError` and `ParticipantIdError`
-are bad input (exit 2, like a usage error); the rest are exit 1.
+The CLI maps them to exit codes: `ProtocolError`, `ParticipantIdError`
+and `SimulatedInputError` are bad input (exit 2, like a usage error); the
+rest are exit 1.
 """
 
 from __future__ import annotations
@@ -25,6 +26,10 @@ class UnbalancedError(ScheduleError):
 
 class ParticipantIdError(Error, ValueError):
     """A participant code does not match the pseudonymous pattern (P01, S01)."""
+
+
+class SimulatedInputError(Error, ValueError):
+    """Simulated input (a script) asked to run a person's trials without being allowed to."""
 
 
 class StorageError(Error):

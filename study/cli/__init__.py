@@ -5,6 +5,7 @@
 - `data`: ``export``, ``analyze``;
 - `simulate`: ``dry-run``;
 - `devices_cmd`: ``devices``;
+- `station`: ``check-station``;
 - `policy`: ``train-policy``, ``policy-figures`` (`train_policy`, `policy_figures`);
 - `common`: the shared options, output and exit codes.
 
@@ -29,7 +30,7 @@ Example::
 
 import typer
 
-from study.cli import data, devices_cmd, plan, policy, session, simulate
+from study.cli import data, devices_cmd, plan, policy, session, simulate, station
 
 app = typer.Typer(
     name="study",
@@ -44,3 +45,4 @@ app = typer.Typer(
 
 for group in (plan.app, session.app, data.app, simulate.app, devices_cmd.app, policy.app):
     app.add_typer(group)
+app.add_typer(station.app)

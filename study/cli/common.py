@@ -2,7 +2,8 @@
 
 Exit codes: 0 done; 1 refused or failed (database state, protocol changed,
 runner missing, trial aborted); 2 bad input (invalid protocol file, a
-participant count that cannot balance, participant ID, usage); 130
+participant count that cannot balance, participant ID, simulated input
+for a person's code without --allow-scripted, usage); 130
 interrupted with Ctrl-C (the trial is stored as aborted and runs again on
 resume).
 """
@@ -39,7 +40,11 @@ def make_console(stderr: bool = False) -> Console:
 def fail(error: Exception) -> NoReturn:
     """Print one line for ``error`` and exit with its code (module docstring)."""
     bad_input = isinstance(
-        error, errors.ProtocolError | errors.ParticipantIdError | errors.UnbalancedError
+        error,
+        errors.ProtocolError
+        | errors.ParticipantIdError
+        | errors.UnbalancedError
+        | errors.SimulatedInputError,
     )
     make_console(stderr=True).print(f"error: {error}", markup=False)
     raise typer.Exit(code=2 if bad_input else 1)

@@ -9,6 +9,11 @@ the user's command ``[vx, vy, wz]`` in m/s and rad/s in the table frame, the
 edges of the trigger and of the pause button since the last call, and
 whether the device is connected. The loop cannot tell a person at a
 joystick from a script.
+
+Each kind also words the participant's screen for itself: `InputDevice.start_prompt`,
+`InputDevice.controls` (on the start screen), `InputDevice.pause_message` and
+`InputDevice.unplugged_message` (keyboard: "Press P to continue"; joystick: "Press the
+pause button (button 2) to continue", and only the joystick is ever unplugged).
 """
 
 from __future__ import annotations
@@ -74,8 +79,28 @@ class InputDevice(ABC):
     name: ClassVar[str]
     #: paced in real time at the control rate (a person) or run as fast as possible
     realtime: ClassVar[bool] = True
-    #: what the participant does to grasp, release and start a trial (on screen)
-    start_prompt: ClassVar[str] = "Pull the trigger to start."
+
+    # What the participant's screen says about this device (each kind words its own).
+
+    @property
+    def start_prompt(self) -> str:
+        """What the participant does to start a trial (the trigger also grasps and releases)."""
+        return "Pull the trigger to start."
+
+    @property
+    def controls(self) -> str:
+        """The device's controls, one line under the start prompt ("" shows none)."""
+        return ""
+
+    @property
+    def pause_message(self) -> str:
+        """The screen while the participant paused the trial: how to continue."""
+        return "Paused. Press the pause button to continue."
+
+    @property
+    def unplugged_message(self) -> str:
+        """The screen while the device reads as disconnected (the trial is paused)."""
+        return "The input device is disconnected: trial paused. Reconnect it to continue."
 
     @abstractmethod
     def connect(self) -> None: ...

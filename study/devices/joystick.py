@@ -41,6 +41,11 @@ def init_pygame_input() -> ModuleType:
     return pygame
 
 
+def button_label(index: int) -> int:
+    """The number printed on a joystick's button for pygame's button ``index`` (from 1)."""
+    return index + 1
+
+
 @dataclass(frozen=True)
 class JoystickInfo:
     index: int
@@ -74,6 +79,34 @@ class PygameJoystick(InputDevice):
 
     name = "joystick"
     realtime = True
+
+    # The participant's screen numbers buttons from 1, as joysticks print them (the
+    # Extreme 3D Pro's trigger is 1, its thumb button 2); the mapping's are pygame's, from 0.
+
+    def _pull(self) -> str:
+        button = self.mapping.grasp_button
+        return "pull the trigger" if button == 0 else f"press button {button_label(button)}"
+
+    @property
+    def start_prompt(self) -> str:
+        return f"{self._pull().capitalize()} to start."
+
+    @property
+    def controls(self) -> str:
+        pause = button_label(self.mapping.pause_button)
+        return (
+            f"Tilt the stick to move, twist it to turn, {self._pull()} to grasp and release,"
+            f" press button {pause} to pause."
+        )
+
+    @property
+    def pause_message(self) -> str:
+        pause = button_label(self.mapping.pause_button)
+        return f"Paused. Press the pause button (button {pause}) to continue."
+
+    @property
+    def unplugged_message(self) -> str:
+        return "Joystick unplugged: trial paused. Plug it back in to continue."
 
     def __init__(
         self, mapping: JoystickMapping, open_joystick: Callable[[int], Any] | None = None

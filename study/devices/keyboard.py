@@ -28,7 +28,18 @@ class KeyboardDevice(InputDevice):
 
     name = "keyboard"
     realtime = True
-    start_prompt = "Press space to start."
+
+    @property
+    def start_prompt(self) -> str:
+        return "Press space to start."
+
+    @property
+    def controls(self) -> str:
+        return "Arrow keys move, A and D turn, space grasps and releases, P pauses."
+
+    @property
+    def pause_message(self) -> str:
+        return "Paused. Press P to continue."
 
     def __init__(self, mapping: JoystickMapping, key_source: Callable[[], dict[int, int]]) -> None:
         self.mapping = mapping

@@ -1,6 +1,6 @@
 """Running trials: the runner interface, the trial loop, the PyBullet runner, sessions, dry-runs.
 
-- `runner`: `TrialSpec` and the `TrialRunner` interface;
+- `runner`: `TrialSpec`, `Station` and the `TrialRunner` interface;
 - `registry`: the runners by name (imported when asked for);
 - `trial_loop`: the 30 Hz loop of one trial;
 - `teleop`: the PyBullet runner behind ``study run``;

@@ -126,7 +126,12 @@ def make_simulated_runner(pf: ProtocolFile, code: str) -> Any:
         return ParticipantScript(person, spec.joystick)
 
     return make_runner(
-        device="scripted", gui=False, script_factory=script, start_screen=False, name="simulated"
+        device="scripted",
+        gui=False,
+        script_factory=script,
+        start_screen=False,
+        name="simulated",
+        device_label="simulated participant",
     )
 
 

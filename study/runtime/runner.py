@@ -13,6 +13,15 @@ outcome in one transaction; when the runner raises
 it stores the attempt as aborted with its reason and what it had
 buffered, and schedules the trial again.
 
+Its life cycle: `TrialRunner.open` acquires and checks everything a
+trial needs (the input device, the window) and raises, for example
+`study.errors.DeviceError` for a missing joystick, before the session
+marks any attempt running, so a wrong device or a missing display leaves
+the database as it was. `TrialRunner.station` then says where and how
+the attempts run (`Station`: the device, whether its input is simulated,
+the screen and window sizes), stored with each attempt; `TrialRunner.close`
+releases it all, also after an error.
+
 The runners themselves are found by name in `study.runtime.registry`,
 which imports them only when asked for, so this interface knows none of
 its implementations.
@@ -21,7 +30,7 @@ its implementations.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import ngsc
 from ngsc.geometry import Environment
@@ -69,14 +78,56 @@ class TrialSpec:
         return self.rules.timeout_s
 
 
+def pixels(size: tuple[int, int] | None) -> str | None:
+    """``WIDTHxHEIGHT`` of a size in pixels (the ``trials.*_px`` columns), None for None."""
+    return None if size is None else f"{size[0]}x{size[1]}"
+
+
+@dataclass(frozen=True)
+class Station:
+    """Where and how a runner's attempts run; stored with each attempt (`columns`).
+
+    The host name and process are stored by the database itself.
+    """
+
+    #: the input device as the runner describes it ("joystick 'Logitech Extreme 3D pro'",
+    #: "keyboard", "scripted", "simulated participant")
+    device: str
+    #: the input is a script or a simulated participant, not a person
+    simulated_input: bool
+    #: the station's screen (width, height) in pixels; None headless or unknown
+    screen_px: tuple[int, int] | None = None
+    #: the participant's window (width, height) in pixels; None headless
+    window_px: tuple[int, int] | None = None
+
+    def columns(self) -> dict[str, Any]:
+        """The ``trials`` columns of this station (`study.record.database.mark_running`)."""
+        return {
+            "device": self.device[:128],
+            "simulated_input": self.simulated_input,
+            "screen_px": pixels(self.screen_px),
+            "window_px": pixels(self.window_px),
+        }
+
+
 @runtime_checkable
 class TrialRunner(Protocol):
-    """Runs trials; `open` before the first and `close` after the last (even on error)."""
+    """Runs trials; `open` before the first and `close` after the last (even on error).
+
+    - `open`: acquire and check the device and the window; raise (one-line
+      `study.errors.Error`) if either is missing. Called again on an open
+      runner, it does nothing;
+    - `station`: the `Station` of the next attempt (valid after `open`);
+    - `run`: one attempt (module docstring);
+    - `close`: release everything; safe after a failed `open` and twice.
+    """
 
     #: stored in ``trials.runner``
     name: str
 
     def open(self) -> None: ...
+
+    def station(self) -> Station: ...
 
     def run(self, spec: TrialSpec, recorder: TrialRecorder) -> TrialOutcome: ...
 

@@ -1,7 +1,7 @@
 """A scripted trial runner without a participant or simulator: for tests and benchmarks only.
 
-Its attempts are stored with ``runner = 'scripted'`` so they cannot pass
-for real data.
+Its attempts are stored with ``runner = 'scripted'`` and
+``simulated_input = True`` so they cannot pass for real data.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 import ngsc
 from study.errors import TrialAborted
 from study.record.recorder import TrialOutcome, TrialRecorder
-from study.runtime.runner import TrialSpec
+from study.runtime.runner import Station, TrialSpec
 
 FaultKind = Literal["sigkill", "interrupt", "abort", "error", "disconnect"]
 
@@ -43,6 +43,10 @@ class ScriptedRunner:
 
     def open(self) -> None:
         self.opened = True
+
+    def station(self) -> Station:
+        """Synthetic input, no window: ``simulated_input`` is True."""
+        return Station(device="scripted runner (synthetic)", simulated_input=True)
 
     def close(self) -> None:
         self.opened = False

@@ -20,16 +20,22 @@ import os
 import re
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, func, insert, select
+from sqlalchemy import Engine, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from study.config.protocol import ProtocolFile
 from study.design.schedule import Schedule, build_schedule
-from study.errors import ParticipantIdError, ProtocolMismatchError, StorageError, TrialAborted
+from study.errors import (
+    ParticipantIdError,
+    ProtocolMismatchError,
+    SimulatedInputError,
+    StorageError,
+    TrialAborted,
+)
 from study.record import database as storage
 from study.record.recorder import TrialOutcome, TrialRecorder
 from study.record.schema import (
@@ -41,9 +47,15 @@ from study.record.schema import (
     Trial,
     utcnow,
 )
-from study.runtime.runner import TrialRunner, TrialSpec
+from study.runtime.runner import Station, TrialRunner, TrialSpec
+from study.runtime.trial_loop import SLOW_FRACTION
 
 _CODE = re.compile(PARTICIPANT_CODE_PATTERN)
+
+
+def is_person_code(code: str) -> bool:
+    """Whether ``code`` names a person (``P01``), not a simulated participant (``S01``)."""
+    return code.startswith("P")
 
 
 def validate_participant_code(code: str) -> str:
@@ -291,6 +303,8 @@ def run_participant(
     recover: bool = False,
     rescue_dir: Path | None = None,
     on_trial: Callable[[TrialReport], None] | None = None,
+    allow_simulated_input: bool = False,
+    on_notice: Callable[[str], None] | None = None,
 ) -> RunSummary:
     """Run ``code``'s next pending trials with ``runner`` under ``pf``, in schedule order.
 
@@ -298,10 +312,25 @@ def run_participant(
     (`check_protocol`); `scheduled_protocol_path` says where it was read from.
 
     Attempts left running by a dead process become aborted first (and are
-    scheduled again). An aborted attempt (`TrialAborted`, an error of the
-    runner) is stored with its reason and stops the run; KeyboardInterrupt
-    is stored the same way and re-raised. Completed trials are never
-    touched. ``max_trials`` stops after that many attempts.
+    scheduled again). Then the runner is opened (`TrialRunner.open`: its
+    device and window are checked there), before any attempt is marked
+    running: a missing joystick or display raises and leaves every attempt
+    as it was. An aborted attempt (`TrialAborted`, an error of the runner)
+    is stored with its reason and stops the run; KeyboardInterrupt is
+    stored the same way and re-raised. Completed trials are never touched.
+    ``max_trials`` stops after that many attempts.
+
+    Provenance: each attempt stores the runner's `TrialRunner.station`
+    (device, simulated input, screen and window size; the host is stored
+    anyway). A person's code (``P01``) is run by a person: a runner whose
+    input is simulated (a script, a simulated participant) raises
+    `SimulatedInputError` before anything runs unless
+    ``allow_simulated_input``. With it, the attempts are stored with
+    ``simulated_input = True`` and, at the first one, the participant is
+    marked ``participants.simulated = True`` for good (said through
+    ``on_notice``): the report then counts it as simulated, not as a
+    person, even if some of its trials were run by a person. Simulated
+    participants (``S01``) need no permission.
     """
     validate_participant_code(code)
     engine = storage.open_engine(db)
@@ -316,6 +345,8 @@ def run_participant(
             recover=recover,
             rescue_dir=rescue_dir,
             on_trial=on_trial,
+            allow_simulated_input=allow_simulated_input,
+            on_notice=on_notice or (lambda _message: None),
         )
     finally:
         engine.dispose()
@@ -332,6 +363,8 @@ def _run(
     recover: bool,
     rescue_dir: Path | None,
     on_trial: Callable[[TrialReport], None] | None,
+    allow_simulated_input: bool,
+    on_notice: Callable[[str], None],
 ) -> RunSummary:
     with Session(engine, expire_on_commit=False) as session:
         participant = storage.get_participant(session, code)
@@ -346,11 +379,27 @@ def _run(
     report = on_trial or (lambda _r: None)
     completed = 0
     stopped: str | None = None
+    marked_simulated = bool(participant.simulated)
     if pending:
-        runner.open()
+        # the device and the window are checked here, before any attempt is marked running
+        try:
+            runner.open()
+        except BaseException:
+            runner.close()
+            raise
     try:
         for trial in pending[: max_trials if max_trials is not None else len(pending)]:
             spec = _spec(trial, code, length, pf, positions[trial.schedule_index])
+            station = runner.station()
+            if station.simulated_input:
+                _check_simulated_input(code, station, runner.name, allow_simulated_input)
+            if station.simulated_input and not marked_simulated:
+                _mark_simulated(engine, participant.id)
+                marked_simulated = True
+                on_notice(
+                    f"{code} is now marked simulated (participants.simulated): its input is"
+                    f" {station.device}, not a person; the report counts {code} as simulated"
+                )
             storage.mark_running(
                 engine,
                 trial.id,
@@ -359,6 +408,7 @@ def _run(
                 started_at=utcnow(),
                 timeout_s=spec.timeout_s,
                 control_rate_hz=spec.control_rate_hz,
+                station=station.columns(),
             )
             recorder = TrialRecorder(engine, trial.id, rescue_dir=rescue_dir)
 
@@ -417,6 +467,25 @@ def _run(
     return RunSummary(code, len(recovered), completed, len(left), stopped, next_index)
 
 
+def _check_simulated_input(code: str, station: Station, runner: str, allowed: bool) -> None:
+    """Refuse simulated input for a person's code unless ``allowed`` (`run_participant`)."""
+    if allowed or not is_person_code(code):
+        return
+    raise SimulatedInputError(
+        f"{code} is a person's code, but the input of runner {runner!r} is simulated"
+        f" ({station.device}); refusing to store a script's trials as a person's. Pass"
+        f" --allow-scripted to run it on purpose ({code} and its trials are then marked"
+        " simulated), or use a simulated participant's code (S01, `study init --simulated`)"
+    )
+
+
+def _mark_simulated(engine: Engine, participant_id: int) -> None:
+    with engine.begin() as conn:
+        conn.execute(
+            update(Participant).where(Participant.id == participant_id).values(simulated=True)
+        )
+
+
 # --- status -------------------------------------------------------------------------------
 
 
@@ -431,6 +500,29 @@ class ParticipantStatus:
     aborted_attempts: int
     running: int
     next_index: int | None
+    #: completed attempts (practice too) whose loop ran slow (`SlowTrial`)
+    slow_trials: int = 0
+
+
+@dataclass(frozen=True)
+class SlowTrial:
+    """A completed attempt whose lowest one-second loop rate was under 90 % of its protocol's.
+
+    The rates are the attempt's stored `study.record.recorder.LoopTiming`
+    (``trials.achieved_rate_hz``, ``min_rate_hz``, ``overruns``); attempts
+    without them (scripted input, older databases) are never slow.
+    """
+
+    code: str
+    schedule_index: int
+    attempt: int
+    practice: bool
+    method_label: str
+    environment: str
+    control_rate_hz: float
+    achieved_rate_hz: float
+    min_rate_hz: float
+    overruns: int
 
 
 @dataclass(frozen=True)
@@ -450,10 +542,17 @@ class StudyStatus:
     protocol_hash: str
     participants: list[ParticipantStatus]
     aborted: list[AbortedAttempt]
+    #: completed attempts whose loop ran under 90 % of the protocol's rate over a second
+    slow: list[SlowTrial] = field(default_factory=list)
 
 
 def study_status(db: str | os.PathLike[str]) -> StudyStatus:
-    """Progress per participant and every aborted attempt with its reason."""
+    """Progress per participant, every aborted attempt with its reason, and every slow trial.
+
+    A completed attempt is slow when its lowest one-second loop rate
+    (``min_rate_hz``) is under `SLOW_FRACTION` (90 %) of its
+    ``control_rate_hz``; NULL rates (scripted input) are never slow.
+    """
     engine = storage.open_engine(db)
     try:
         with Session(engine) as session:
@@ -483,6 +582,34 @@ def study_status(db: str | os.PathLike[str]) -> StudyStatus:
                 if status in ("planned", "running"):
                     current = next_index[code]
                     next_index[code] = first if current is None else min(current, first)
+            slow = [
+                SlowTrial(
+                    code,
+                    t.schedule_index,
+                    t.attempt,
+                    bool(t.practice),
+                    t.method_label,
+                    t.environment,
+                    float(t.control_rate_hz or 0.0),  # not NULL here (the WHERE below)
+                    float(t.achieved_rate_hz or 0.0),
+                    float(t.min_rate_hz or 0.0),
+                    int(t.overruns or 0),
+                )
+                for code, t in session.execute(
+                    select(Participant.code, Trial)
+                    .join(Trial, Trial.participant_id == Participant.id)
+                    .where(
+                        Trial.status == "completed",
+                        Trial.min_rate_hz.is_not(None),
+                        Trial.control_rate_hz.is_not(None),
+                        Trial.min_rate_hz < SLOW_FRACTION * Trial.control_rate_hz,
+                    )
+                    .order_by(Participant.code, Trial.schedule_index, Trial.attempt)
+                ).all()
+            ]
+            slow_per_code: dict[str, int] = {}
+            for trial in slow:
+                slow_per_code[trial.code] = slow_per_code.get(trial.code, 0) + 1
             participants = []
             for code, tally in tallies.items():
 
@@ -510,6 +637,7 @@ def study_status(db: str | os.PathLike[str]) -> StudyStatus:
                         aborted_attempts=count("aborted"),
                         running=count("running"),
                         next_index=next_index[code],
+                        slow_trials=slow_per_code.get(code, 0),
                     )
                 )
             aborted = [
@@ -529,6 +657,6 @@ def study_status(db: str | os.PathLike[str]) -> StudyStatus:
                     .order_by(Participant.code, Trial.schedule_index, Trial.attempt)
                 ).all()
             ]
-            return StudyStatus(study.name, study.protocol_hash, participants, aborted)
+            return StudyStatus(study.name, study.protocol_hash, participants, aborted, slow)
     finally:
         engine.dispose()

@@ -1,12 +1,25 @@
 """The PyBullet teleoperation runner behind ``study run``: scene, device, controller, trial loop.
 
 `make_runner` is the ``pybullet`` entry of `study.runtime.registry.RUNNERS`. It
-opens one PyBullet client for the whole run (a window for people,
-headless for scripted input) and one input device, and runs each trial:
-a start screen ("Trial 5 of 48", "Mode B", "pull the trigger to start"),
-then `study.runtime.trial_loop.run_trial`. The device is chosen by
-``device=`` or the ``STUDY_DEVICE`` environment variable: ``joystick``
-(default), ``keyboard`` or ``scripted``.
+opens one input device and one PyBullet client for the whole run (a
+window for people, headless for scripted input) and runs each trial: a
+start screen ("Trial 5 of 48", "Mode B", "Pull the trigger to start.",
+and the device's controls), then `study.runtime.trial_loop.run_trial`,
+then the result ("Done." or "Time is up.") for `PyBulletRunner.result_screen_s`
+(1.5 s). The device is chosen by ``device=`` or the ``STUDY_DEVICE``
+environment variable: ``joystick`` (default), ``keyboard`` or ``scripted``.
+
+`PyBulletRunner.open` opens the device first (given the protocol's
+``joystick`` mapping), so a missing joystick is a `study.errors.DeviceError`
+before any window or attempt; then the window. `PyBulletRunner.station`
+is the device, whether its input is simulated (scripted), the screen and
+the window size, stored with each attempt.
+
+The participant's screen only says what the participant needs, worded
+for the device in use (`study.devices.base.InputDevice.controls` and
+friends); what the experimenter needs (X in the window aborts a paused
+trial or its start screen) goes to ``notify``, the experimenter's
+terminal in ``study run``.
 
 Faults become aborted attempts with a reason (`study.errors.TrialAborted`):
 the window closed, the experimenter aborting while a trial is paused.
@@ -25,8 +38,10 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 from threadpoolctl import threadpool_limits
@@ -37,11 +52,21 @@ from ngsc.policy import AnalyticExpert, RobotPolicy
 from study.devices.base import InputDevice
 from study.devices.joystick import PygameJoystick
 from study.devices.keyboard import KeyboardDevice
+from study.devices.mapping import JoystickMapping
 from study.devices.scripted import GoalSeeker, Script, ScriptedDevice
 from study.errors import Error, TrialAborted, WindowClosedError
 from study.record.recorder import TrialOutcome, TrialRecorder
-from study.runtime.runner import TrialSpec
-from study.runtime.trial_loop import MESSAGE_ABORT_HINT, KeyBuffer, LoopConfig, Pacer, run_trial
+from study.runtime.runner import Station, TrialSpec
+from study.runtime.trial_loop import (
+    MESSAGE_ABORT_HINT,
+    MESSAGE_DONE,
+    MESSAGE_TIME_UP,
+    KeyBuffer,
+    LoopConfig,
+    Pacer,
+    run_trial,
+)
+from study.sim.display import screen_size_px
 from study.sim.scene import Scene, SceneConfig
 
 DeviceKind = Literal["joystick", "keyboard", "scripted"]
@@ -107,47 +132,130 @@ class PyBulletRunner:
     scene_config: SceneConfig | None = None
     #: the window's (width, height) in pixels when ``scene_config`` is not given
     window_px: tuple[int, int] | None = None
+    #: the window's title when ``scene_config`` is not given (None: `SceneConfig`'s)
+    window_title: str | None = None
+    #: where PyBullet's console output goes when ``scene_config`` is not given
+    #: (`SceneConfig.log_path`; None: the terminal)
+    log_path: Path | None = None
     #: the scripted device's unplugged readings (fault tests)
     unplugged_steps: tuple[int, ...] = ()
+    #: the experimenter's slow-loop warnings (`LoopConfig.on_slow`), e.g. print to stderr
+    warn: Callable[[str], None] | None = None
+    #: the protocol's ``[joystick]`` mapping: with it `open` opens and checks the device
+    #: (without it, the device opens at the first trial, from `TrialSpec.joystick`)
+    joystick: JoystickMapping | None = None
+    #: what the experimenter is told (which key aborts, a trial paused); default stderr
+    notify: Callable[[str], None] | None = None
+    #: ``trials.device`` of the attempts; default the device's `describe`
+    device_label: str | None = None
+    #: how long the result ("Done.", "Time is up.") stays on the participant's screen (s);
+    #: after the trial ended, so it never adds to a duration
+    result_screen_s: float = 1.5
+    #: the wall clock of the start and result screens, and its sleep (tests inject fakes)
+    clock: Callable[[], float] = time.perf_counter
+    sleep: Callable[[float], None] = time.sleep
     name: str = "pybullet"
     scene: Scene | None = None
     device: InputDevice | None = None
     keys: KeyBuffer = field(default_factory=KeyBuffer)
     _policies: dict[str, tuple[RobotPolicy, str]] = field(default_factory=dict)
     _thread_limits: Any = None
+    _screen_px: tuple[int, int] | None = None
+    #: the clock time until which the last result stays on screen, None when none is shown
+    _result_until: float | None = None
+    _rate_hz: float = 30.0
+
+    def _notify(self, message: str) -> None:
+        (self.notify or _stderr)(message)
 
     def open(self) -> None:
-        # The policy's matrices are tiny: a BLAS thread pool only adds
-        # hand-offs, and its idle threads spin for the core the loop needs.
-        self._thread_limits = threadpool_limits(limits=1)
-        config = self.scene_config
-        if config is None:
-            config = SceneConfig(gui=self.gui)
-            if self.window_px is not None:
-                width, height = self.window_px
-                config = dataclasses.replace(config, window_width_px=width, window_height_px=height)
-        self.scene = Scene(config).connect()
+        """Open and check the input device, then the window; nothing if already open.
+
+        Raises `study.errors.DeviceError` for a missing device (before any
+        window opens) and `study.errors.SceneError` without a display; what
+        was opened is closed again.
+        """
+        if self.scene is not None and self.scene.is_connected():
+            return
+        try:
+            if self.joystick is not None and self.device_kind != "scripted":
+                self.device = self._new_device(self.joystick)
+            # The policy's matrices are tiny: a BLAS thread pool only adds
+            # hand-offs, and its idle threads spin for the core the loop needs.
+            self._thread_limits = threadpool_limits(limits=1)
+            config = self.scene_config
+            if config is None:
+                config = SceneConfig(gui=self.gui, log_path=self.log_path)
+                if self.window_px is not None:
+                    width, height = self.window_px
+                    config = dataclasses.replace(
+                        config, window_width_px=width, window_height_px=height
+                    )
+                if self.window_title is not None:
+                    config = dataclasses.replace(config, window_title=self.window_title)
+            self._screen_px = screen_size_px() if config.gui else None
+            self.scene = Scene(config).connect()
+        except BaseException:
+            self.close()
+            raise
+        if self.device_kind != "scripted" and self.start_screen:
+            log = self.scene.config.log_path
+            self._notify(
+                "experimenter: X in the participant's window aborts a trial at its start"
+                " screen or while it is paused; Ctrl-C here stops the run (the trial is stored"
+                " as aborted and runs again on resume)"
+                + (f"; PyBullet's console output goes to {log}" if log is not None else "")
+            )
+
+    def station(self) -> Station:
+        """The device, simulated input (scripted), the screen and window (None headless)."""
+        if self.device_label is not None:
+            device = self.device_label
+        elif self.device is not None and self.device_kind != "scripted":
+            device = self.device.describe()
+        else:
+            device = self.device_kind
+        config = self.scene.config if self.scene is not None else None
+        window = None
+        if config is not None and config.gui:
+            window = (config.window_width_px, config.window_height_px)
+        return Station(
+            device=device,
+            simulated_input=self.device_kind == "scripted",
+            screen_px=self._screen_px,
+            window_px=window,
+        )
+
+    def _new_device(self, mapping: JoystickMapping) -> InputDevice:
+        """The joystick or keyboard, connected (`study.errors.DeviceError` if missing)."""
+        device: InputDevice
+        if self.device_kind == "joystick":
+            device = PygameJoystick(mapping)
+        elif self.device_kind == "keyboard":
+            device = KeyboardDevice(mapping, self.keys.get)
+        else:
+            raise Error("a scripted device is made per trial")  # pragma: no cover
+        device.connect()
+        return device
 
     def _device(self, spec: TrialSpec) -> InputDevice:
         if self.device is not None and self.device_kind != "scripted":
             return self.device
-        if self.device_kind == "joystick":
-            self.device = PygameJoystick(spec.joystick)
-        elif self.device_kind == "keyboard":
-            self.device = KeyboardDevice(spec.joystick, self.keys.get)
-        else:
-            script = (
-                self.script_factory(spec)
-                if self.script_factory is not None
-                else GoalSeeker(speed_m_s=spec.joystick.max_speed_m_s, rate_hz=spec.control_rate_hz)
-            )
-            self.device = ScriptedDevice(script, self.unplugged_steps)
+        if self.device_kind != "scripted":
+            self.device = self._new_device(spec.joystick)
+            return self.device
+        script = (
+            self.script_factory(spec)
+            if self.script_factory is not None
+            else GoalSeeker(speed_m_s=spec.joystick.max_speed_m_s, rate_hz=spec.control_rate_hz)
+        )
+        self.device = ScriptedDevice(script, self.unplugged_steps)
         self.device.connect()
         return self.device
 
     def _policy(self, kind: str) -> tuple[RobotPolicy, str]:
         if kind not in self._policies:
-            self._policies[kind] = make_policy(kind)
+            self._policies[kind] = make_policy(kind, self.notify)
         return self._policies[kind]
 
     def run(self, spec: TrialSpec, recorder: TrialRecorder) -> TrialOutcome:
@@ -161,6 +269,8 @@ class PyBulletRunner:
 
     def _run(self, scene: Scene, spec: TrialSpec, recorder: TrialRecorder) -> TrialOutcome:
         device = self._device(spec)
+        self._rate_hz = spec.control_rate_hz
+        self._finish_result(scene, device)
         policy, policy_name = self._policy(spec.robot_policy)
         controller = make_controller(
             spec.method, spec.controller_params, policy, spec.controller_seed
@@ -175,20 +285,73 @@ class PyBulletRunner:
         rules = spec.rules
         if self.grasp_yaw_tolerance_rad is not None:
             rules = dataclasses.replace(rules, grasp_yaw_tolerance_rad=self.grasp_yaw_tolerance_rad)
-        config = LoopConfig(rate_hz=spec.control_rate_hz, rules=rules, realtime=device.realtime)
+        config = LoopConfig(
+            rate_hz=spec.control_rate_hz,
+            rules=rules,
+            realtime=device.realtime,
+            on_slow=self.warn,
+            label=f"{spec.participant} trial {spec.schedule_index}/{spec.schedule_length}"
+            f" ({spec.method_label}, {spec.environment.name})",
+        )
         outcome = run_trial(
-            scene, device, controller, spec.environment, recorder, config, keys=self.keys
+            scene,
+            device,
+            controller,
+            spec.environment,
+            recorder,
+            config,
+            keys=self.keys,
+            notify=self._notify if device.realtime else None,
         )
         if device.realtime:
+            # shown now, kept for result_screen_s while the session stores the trial
+            # (the next trial, or close, waits out the rest): the duration is already taken
+            success = outcome.outcome == "success"
+            scene.show_text("hint", "")
             scene.show_text(
-                "message", "Done." if outcome.outcome == "success" else "Time is up.", line=2
+                "message",
+                MESSAGE_DONE if success else MESSAGE_TIME_UP,
+                line=2,
+                rgb=(0.05, 0.45, 0.05) if success else (0.8, 0.0, 0.0),
             )
+            self._result_until = self.clock() + self.result_screen_s
         return outcome
 
+    def _finish_result(self, scene: Scene, device: InputDevice | None) -> None:
+        """Keep the last result on screen until its time is up; then clear it.
+
+        The window stays responsive, and the device is read (and its
+        readings dropped) at least once, so a trigger pulled meanwhile
+        does not start the next trial.
+        """
+        if self._result_until is None:
+            return
+        until, self._result_until = self._result_until, None
+        pacer = Pacer(self._rate_hz, 0.0, self.clock, self.sleep)
+        while True:
+            self.keys.events = scene.keyboard_events()
+            scene.reset_camera()
+            if device is not None and device.realtime:
+                device.get_action(None)
+            if self.clock() >= until:
+                break
+            pacer.wait()
+        scene.show_text("message", "")
+
     def _start_screen(self, scene: Scene, device: InputDevice, spec: TrialSpec) -> None:
-        """Wait for the trigger; the participant rests here between trials."""
-        pacer = Pacer(spec.control_rate_hz, 0.0)
-        scene.show_text("message", device.start_prompt, line=2)
+        """Wait for the trigger; the participant rests here between trials.
+
+        The screen shows the device's start prompt and controls; while the
+        device is unplugged, its unplugged message. X in the window (any
+        device) aborts; the experimenter is told so on the terminal.
+        """
+        pacer = Pacer(spec.control_rate_hz, 0.0, self.clock, self.sleep)
+
+        def prompt() -> None:
+            scene.show_text("message", device.start_prompt, line=2)
+            scene.show_text("hint", device.controls, line=3, size=1.2)
+
+        prompt()
         unplugged = False
         while True:
             pacer.wait()
@@ -197,31 +360,40 @@ class PyBulletRunner:
             action = device.get_action(None)
             if not action.connected and not unplugged:
                 unplugged = True
-                scene.show_text(
-                    "message", "Joystick unplugged. Plug it back in.", line=2, rgb=(0.8, 0.0, 0.0)
+                scene.show_text("message", device.unplugged_message, line=2, rgb=(0.8, 0.0, 0.0))
+                scene.show_text("hint", "")
+                self._notify(
+                    f"{device.describe()} unplugged at the start screen of trial"
+                    f" {spec.schedule_index}: plug it back in; {MESSAGE_ABORT_HINT}"
                 )
-                scene.show_text("hint", MESSAGE_ABORT_HINT, line=3, size=1.2)
             elif action.connected and unplugged:
                 unplugged = False
-                scene.show_text("message", device.start_prompt, line=2)
-                scene.show_text("hint", "")
-            if action.abort:
+                prompt()
+            if action.abort or self.keys.abort_pressed():
                 raise TrialAborted("the experimenter aborted the trial at its start screen")
-            if action.grasp:
+            if action.grasp and action.connected:
                 break
         scene.show_text("message", "")
         scene.show_text("hint", "")
 
     def close(self) -> None:
-        if self.device is not None:
-            self.device.disconnect()
-            self.device = None
-        if self.scene is not None:
-            self.scene.disconnect()
-            self.scene = None
-        if self._thread_limits is not None:
-            self._thread_limits.restore_original_limits()
-            self._thread_limits = None
+        """Wait out the last result on screen, then close the device and the window."""
+        try:
+            if self.scene is not None and self.scene.is_connected():
+                self._finish_result(self.scene, self.device)
+        except Error:
+            pass  # the window went away meanwhile: nothing left to show
+        finally:
+            self._result_until = None
+            if self.device is not None:
+                self.device.disconnect()
+                self.device = None
+            if self.scene is not None:
+                self.scene.disconnect()
+                self.scene = None
+            if self._thread_limits is not None:
+                self._thread_limits.restore_original_limits()
+                self._thread_limits = None
 
 
 def make_runner(
@@ -233,7 +405,12 @@ def make_runner(
 
     ``device`` defaults to ``STUDY_DEVICE`` or ``joystick``; ``gui`` to a
     window for people and headless for scripted input. A scripted runner is
-    named ``pybullet-scripted`` so its trials cannot pass for a person's.
+    named ``pybullet-scripted`` and its station says ``simulated_input``, so
+    its trials cannot pass for a person's. The other ``options`` are
+    `PyBulletRunner`'s fields; ``study run`` gives ``joystick`` (the
+    protocol's mapping, so `PyBulletRunner.open` checks the device),
+    ``window_px``, ``window_title`` (the study's name), ``log_path``
+    (PyBullet's console output), ``notify`` and ``warn``.
     """
     kind = device or os.environ.get("STUDY_DEVICE", "joystick")
     if kind not in DEVICES:

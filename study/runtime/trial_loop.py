@@ -30,6 +30,15 @@ workspace clip, grasp and release on the trigger, the timeout), and:
   clock and the trial time is wall time minus pauses; scripted devices run
   as fast as possible and the trial time is ``step / rate_hz``. Either way
   ``loop_period_s`` is the measured wall time since the previous step.
+- **Timing kept.** A real-time trial measures how well it kept the rate
+  (`RateMonitor`, definitions there) and returns it as the outcome's
+  `~study.record.recorder.LoopTiming` (stored on the attempt: achieved
+  rate, lowest one-second rate, overruns). While the rate over the last
+  second is under `SLOW_FRACTION` (90 %) of ``rate_hz``,
+  ``LoopConfig.on_slow`` gets a one-line warning, at most once per second
+  of trial time: the simulation advances one period per step, so the robot
+  then moves slower than commanded. Scripted trials are not timed
+  (``timing`` None) and never read the clock for their trial time.
 """
 
 from __future__ import annotations
@@ -51,9 +60,17 @@ from ngsc.task import (
     timed_out,
 )
 from study.devices.base import DeviceAction, InputDevice, Observation
+from study.devices.keyboard import KEY_WAS_TRIGGERED
 from study.errors import TrialAborted
-from study.record.recorder import TrialOutcome, TrialRecorder
+from study.record.recorder import LoopTiming, TrialOutcome, TrialRecorder
 from study.sim.scene import Scene
+
+#: a trial is slow while its rate over one second is under this fraction of the protocol's
+SLOW_FRACTION = 0.9
+#: a step overran when its measured period exceeded this many protocol periods
+OVERRUN_FACTOR = 1.5
+#: the window of the lowest rate and of the slow-loop warning (s of trial time)
+RATE_WINDOW_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -66,6 +83,11 @@ class LoopConfig:
     realtime: bool = True
     #: the last this long of a real-time step's wait is spun, not slept (OS sleep is coarse)
     spin_s: float = 0.0015
+    #: told a one-line warning while a real-time loop runs under 90 % of rate_hz
+    #: (at most once per second of trial time); None: no warning
+    on_slow: Callable[[str], None] | None = None
+    #: how the warning names the trial, e.g. "P01 trial 5/52 (Mode B, E2)"
+    label: str = "the trial"
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
@@ -73,14 +95,22 @@ class LoopConfig:
 
 
 class Pacer:
-    """Wall-clock pacing at a fixed rate: `wait` returns at the next tick (sleep, then spin)."""
+    """Wall-clock pacing at a fixed rate: `wait` returns at the next tick (sleep, then spin).
+
+    ``clock`` and ``sleep`` are the wall clock's (tests inject a fake one).
+    """
 
     def __init__(
-        self, rate_hz: float, spin_s: float, clock: Callable[[], float] = time.perf_counter
+        self,
+        rate_hz: float,
+        spin_s: float,
+        clock: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
     ):
         self.dt = 1.0 / rate_hz
         self.spin_s = spin_s
         self.clock = clock
+        self.sleep = sleep
         self.next = clock() + self.dt
 
     def wait(self) -> None:
@@ -90,13 +120,83 @@ class Pacer:
             return
         remaining = self.next - now - self.spin_s
         if remaining > 0:
-            time.sleep(remaining)
+            self.sleep(remaining)
         while self.clock() < self.next:
             pass
         self.next += self.dt
 
     def restart(self) -> None:
         self.next = self.clock() + self.dt
+
+
+class RateMonitor:
+    """How well a real-time loop keeps its rate, step by step; `timing` is the attempt's.
+
+    Fed each control step's trial time ``t_s`` (wall time minus pauses)
+    and its measured period (None after a pause). Definitions, over the
+    trial's ``n`` steps at times ``t_0 .. t_{n-1}``:
+
+    - **achieved rate**: ``(n - 1) / (t_{n-1} - t_0)``, control steps per
+      second of trial time (pauses excluded);
+    - **window rate** at step ``j``: with ``i`` the latest earlier step at
+      least `RATE_WINDOW_S` (1 s) before it, ``(j - i) / (t_j - t_i)``:
+      the steps per second over the shortest run of whole periods ending
+      at ``j`` that lasts a second or more (no window cuts a period, so a
+      steady 30 Hz loop gives exactly 30, not 30 or 31). None until one
+      second has passed;
+    - **lowest rate** (``min_rate_hz``): the lowest window rate of the
+      trial; a trial shorter than one second has no window, and its
+      lowest rate is its achieved rate;
+    - **overruns**: steps whose measured period exceeded `OVERRUN_FACTOR`
+      (1.5) protocol periods (what a frame-rate check calls a dropped frame).
+    """
+
+    def __init__(self, rate_hz: float, window_s: float = RATE_WINDOW_S) -> None:
+        self.rate_hz = rate_hz
+        self.window_s = window_s
+        self.overrun_s = OVERRUN_FACTOR / rate_hz
+        #: the trial time of every step so far
+        self.times: list[float] = []
+        self.overruns = 0
+        self.min_rate_hz: float | None = None
+        self._start = 0
+
+    def step(self, t_s: float, period_s: float | None) -> float | None:
+        """Add a step; the window rate ending at it (None within the first second)."""
+        times = self.times
+        times.append(t_s)
+        if period_s is not None and period_s > self.overrun_s:
+            self.overruns += 1
+        j = len(times) - 1
+        i = self._start
+        while i + 1 < j and t_s - times[i + 1] >= self.window_s:
+            i += 1
+        self._start = i
+        span = t_s - times[i]
+        if j == 0 or span < self.window_s:
+            return None
+        rate = (j - i) / span
+        if self.min_rate_hz is None or rate < self.min_rate_hz:
+            self.min_rate_hz = rate
+        return rate
+
+    def timing(self) -> LoopTiming | None:
+        """The attempt's `LoopTiming`; None with fewer than two steps (nothing measured)."""
+        times = self.times
+        if len(times) < 2 or times[-1] <= times[0]:
+            return None
+        achieved = (len(times) - 1) / (times[-1] - times[0])
+        lowest = achieved if self.min_rate_hz is None else self.min_rate_hz
+        return LoopTiming(achieved, lowest, self.overruns)
+
+
+def slow_message(label: str, rate_hz: float, protocol_hz: float, t_s: float) -> str:
+    """The experimenter's one-line warning of a slow loop."""
+    return (
+        f"warning: slow loop in {label}: {rate_hz:.1f} Hz over the last second against the"
+        f" protocol's {protocol_hz:g} Hz (under {SLOW_FRACTION:.0%}) at {t_s:.1f} s of trial"
+        f" time; the robot moves at {rate_hz / protocol_hz:.0%} of the commanded speed"
+    )
 
 
 class KeyBuffer:
@@ -108,10 +208,21 @@ class KeyBuffer:
     def get(self) -> dict[int, int]:
         return self.events
 
+    def abort_pressed(self) -> bool:
+        """X went down in the window this step: the experimenter's abort, whatever the device."""
+        return bool(self.events.get(ABORT_KEY, 0) & KEY_WAS_TRIGGERED)
 
-MESSAGE_UNPLUGGED = "Joystick unplugged: trial paused. Plug it back in to continue."
-MESSAGE_PAUSED = "Paused. Press the pause button to continue."
-MESSAGE_ABORT_HINT = "Experimenter: press X in this window to abort the trial."
+
+#: the experimenter's abort key in the participant's window (a paused trial, a start screen)
+ABORT_KEY = ord("x")
+
+# The participant's screen: the device's own words (`InputDevice.pause_message`,
+# `InputDevice.unplugged_message`, `InputDevice.controls`) and these. Nothing meant for
+# the experimenter: that goes to ``notify`` (the terminal).
+MESSAGE_DONE = "Done."
+MESSAGE_TIME_UP = "Time is up."
+#: the experimenter's hint, on the terminal (never on the participant's screen)
+MESSAGE_ABORT_HINT = "press X in the participant's window to abort the trial"
 
 
 @dataclass
@@ -133,17 +244,26 @@ def run_trial(
     config: LoopConfig,
     keys: KeyBuffer | None = None,
     on_step: Callable[[int], None] | None = None,
+    *,
+    clock: Callable[[], float] = time.perf_counter,
+    sleep: Callable[[float], None] = time.sleep,
+    notify: Callable[[str], None] | None = None,
 ) -> TrialOutcome:
     """Run one trial in ``env`` (already set in ``scene``) to success or timeout (module docstring).
 
-    ``keys`` is refreshed from the window once per step. Raises
-    `TrialAborted` when the experimenter aborts during a pause.
+    ``keys`` is refreshed from the window once per step. ``clock`` and
+    ``sleep`` are the wall clock's (a test injects a fake one). Raises
+    `TrialAborted` when the experimenter aborts during a pause (X in the
+    window); ``notify`` tells the experimenter, when a pause starts, how.
     """
     dt = 1.0 / config.rate_hz
     pose = scene.move_gripper(env.start.x_m, env.start.y_m, env.start.yaw_rad)
     st = _State(cmd_pose=env.start.as_array(), pose=pose, phase_start=pose[:2].copy())
-    pacer = Pacer(config.rate_hz, config.spin_s) if config.realtime else None
-    wall_start = time.perf_counter()
+    pacer = Pacer(config.rate_hz, config.spin_s, clock, sleep) if config.realtime else None
+    monitor = RateMonitor(config.rate_hz) if config.realtime else None
+    slow_below_hz = SLOW_FRACTION * config.rate_hz
+    warned_at: float | None = None
+    wall_start = clock()
     paused_s = 0.0
     last_wall: float | None = None
     rules = config.rules
@@ -173,20 +293,22 @@ def run_trial(
         recorder.event(kind, st.t_s, reason)
         scene.show_text(
             "message",
-            MESSAGE_UNPLUGGED if unplugged else MESSAGE_PAUSED,
+            device.unplugged_message if unplugged else device.pause_message,
             line=2,
             rgb=(0.8, 0.0, 0.0),
         )
-        scene.show_text("hint", MESSAGE_ABORT_HINT, line=3, size=1.2)
-        t0 = time.perf_counter()
-        waiter = Pacer(config.rate_hz, 0.0) if config.realtime else None
+        scene.show_text("hint", "")
+        if notify is not None:
+            notify(f"trial paused at {st.t_s:.1f} s ({reason}): {MESSAGE_ABORT_HINT}")
+        t0 = clock()
+        waiter = Pacer(config.rate_hz, 0.0, clock, sleep) if config.realtime else None
         while True:
             if waiter is not None:
                 waiter.wait()
             a = read()
-            if a.abort:
-                what = "unplugged" if unplugged else "paused"
-                raise TrialAborted(f"joystick {what}; the experimenter aborted the trial")
+            if a.abort or (keys is not None and keys.abort_pressed()):
+                what = f"{device.describe()} unplugged" if unplugged else "trial paused"
+                raise TrialAborted(f"{what}; the experimenter aborted the trial")
             if unplugged and a.connected:
                 recorder.event("reconnect", st.t_s, device.describe())
                 break
@@ -196,7 +318,7 @@ def run_trial(
         scene.show_text("message", "")
         scene.show_text("hint", "")
         if config.realtime:
-            paused_s += time.perf_counter() - t0
+            paused_s += clock() - t0
             if pacer is not None:
                 pacer.restart()
 
@@ -210,7 +332,7 @@ def run_trial(
             hold("pause button", action)
             last_wall = None
             continue
-        now = time.perf_counter()
+        now = clock()
         period = None if last_wall is None else now - last_wall
         last_wall = now
         if config.realtime:
@@ -245,17 +367,31 @@ def run_trial(
             loop_period_s=period,
         )
         st.step += 1
+        if monitor is not None:
+            rate = monitor.step(st.t_s, period)
+            if (
+                rate is not None
+                and rate < slow_below_hz
+                and config.on_slow is not None
+                and (warned_at is None or st.t_s - warned_at >= RATE_WINDOW_S)
+            ):
+                warned_at = st.t_s
+                config.on_slow(slow_message(config.label, rate, config.rate_hz, st.t_s))
         if on_step is not None:
             on_step(st.step)
         if action.grasp:
             done = _trigger(scene, env, recorder, config, st)
             if done:
-                return TrialOutcome("success", _duration(st))
+                return TrialOutcome("success", _duration(st), _timing(monitor))
         if timed_out(rules, st.step, st.t_s, config.rate_hz):
             recorder.event("note", st.t_s, f"timeout after {rules.timeout_s:g} s")
-            return TrialOutcome("timeout", _duration(st))
+            return TrialOutcome("timeout", _duration(st), _timing(monitor))
         if pacer is not None:
             pacer.wait()
+
+
+def _timing(monitor: RateMonitor | None) -> LoopTiming | None:
+    return None if monitor is None else monitor.timing()
 
 
 def _duration(st: _State) -> float | None:

@@ -11,12 +11,26 @@ from typer.testing import CliRunner
 
 from study import errors
 from study.cli import app
+from study.config.protocol import load_protocol
 from study.design.schedule import build_schedule
 from study.runtime import registry as runner_module
 from study.runtime.scripted import ScriptedRunner
 from tests.study.conftest import PAPER_PROTOCOL, mutate
 
+PAPER = load_protocol(PAPER_PROTOCOL)
+
 cli = CliRunner()
+
+
+@pytest.fixture(autouse=True)
+def station(monkeypatch):
+    """A station with a display of unknown size (tests that need another patch it again)."""
+    from study.sim import display
+
+    monkeypatch.setattr(display, "require_display", lambda: None)
+    monkeypatch.setattr(display, "screen_size_px", lambda: None)
+    return display
+
 
 COMMANDS = [
     "init",
@@ -145,6 +159,7 @@ def test_run_without_the_teleoperation_runner_says_so(study_db, monkeypatch) -> 
 def test_run_with_the_scripted_runner(study_db) -> None:
     db, _ = study_db
     args = ["run", "--participant", "P01", "--db", str(db), "--runner", "scripted"]
+    args.append("--allow-scripted")  # synthetic input for a person's code (P01)
     result = cli.invoke(app, [*args, "--max-trials", "5"])
     assert result.exit_code == 0, result.output
     assert "scripted runner: synthetic trials" in result.stderr
@@ -165,7 +180,11 @@ def test_run_with_the_scripted_runner(study_db) -> None:
 def test_run_refuses_bad_participants(study_db, participant, code, message) -> None:
     db, _ = study_db
     result = cli.invoke(
-        app, ["run", "--participant", participant, "--db", str(db), "--runner", "scripted"]
+        app,
+        [
+            *("run", "--participant", participant, "--db", str(db)),
+            *("--runner", "scripted", "--allow-scripted"),
+        ],
     )
     assert result.exit_code == code
     assert message in result.stderr
@@ -186,6 +205,7 @@ def test_run_refuses_a_changed_protocol_unless_accepted(study_db) -> None:
         "scripted",
         "--max-trials",
         "1",
+        "--allow-scripted",
     ]
     result = cli.invoke(app, args)
     assert result.exit_code == 1
@@ -202,13 +222,20 @@ def test_run_aborted_trial_exits_1_and_ctrl_c_exits_130(study_db, monkeypatch) -
     monkeypatch.setitem(
         runner_module.RUNNERS, "ctrlc", lambda: ScriptedRunner(faults={3: ("interrupt", 5)})
     )
-    base = ["run", "--participant", "P01", "--db", str(db), "--runner"]
+    base = ["run", "--participant", "P01", "--db", str(db), "--allow-scripted", "--runner"]
     result = cli.invoke(app, [*base, "faulty"])
     assert result.exit_code == 1
     assert "stopped: trial 2 aborted: joystick disconnected" in result.stderr
-    result = cli.invoke(app, [*base, "ctrlc"])
+    # the resume hint is the whole command that was run
+    assert f"it runs again on resume: `study run --participant P01 --db {db}" in result.stderr
+    assert "--allow-scripted --runner faulty`" in result.stderr
+    result = cli.invoke(app, [*base, "ctrlc", "--max-trials", "9"])
     assert result.exit_code == 130
     assert "interrupted: the trial is stored as aborted" in result.stderr
+    assert (
+        f"resume with `study run --participant P01 --db {db} --max-trials 9 --allow-scripted"
+        " --runner ctrlc`" in result.stderr
+    )
 
     status = cli.invoke(app, ["status", "--db", str(db)])
     assert status.exit_code == 0, status.output
@@ -252,6 +279,7 @@ def test_export_writes_csv_and_parquet(study_db, tmp_path) -> None:
             "scripted",
             "--max-trials",
             "3",
+            "--allow-scripted",
         ],
     )
     out = tmp_path / "export"
@@ -300,7 +328,16 @@ def test_run_window_size_reaches_the_runner_and_bad_sizes_are_refused(
     args = ["run", "--participant", "P01", "--db", str(db), "--device", "keyboard"]
     result = cli.invoke(app, [*args, "--window", "1024x600"])
     assert result.exit_code == 1 and "stop here" in result.stderr
-    assert seen == {"name": "pybullet", "window_px": (1024, 600), "device": "keyboard"}
+    notify, warn = seen.pop("notify"), seen.pop("warn")
+    assert callable(notify) and callable(warn)
+    assert seen == {
+        "name": "pybullet",
+        "window_px": (1024, 600),
+        "device": "keyboard",
+        "joystick": PAPER.protocol.joystick,  # so the runner's open() checks the device
+        "window_title": "ngsc_2020",  # the study's name
+        "log_path": db.parent / "study-pybullet.log",  # PyBullet's output, beside the database
+    }
     for bad in ("1024", "10x600", "wide", "1024x-600"):
         result = cli.invoke(app, [*args, "--window", bad])
         assert result.exit_code == 2, (bad, result.output)
@@ -308,14 +345,24 @@ def test_run_window_size_reaches_the_runner_and_bad_sizes_are_refused(
         assert "Traceback" not in result.output
 
 
-def test_the_runner_opens_its_window_at_the_size_asked_for() -> None:
+def test_the_runner_opens_its_window_at_the_size_asked_for(tmp_path) -> None:
     from study.runtime.teleop import make_runner
 
-    runner = make_runner(device="scripted", window_px=(800, 500))
+    log = tmp_path / "study-pybullet.log"
+    runner = make_runner(device="scripted", window_px=(800, 500), window_title="s1", log_path=log)
     runner.open()
     try:
         assert runner.scene is not None
         config = runner.scene.config
         assert (config.window_width_px, config.window_height_px) == (800, 500)
+        assert (config.window_title, config.log_path) == ("s1", log)
     finally:
         runner.close()
+
+
+def test_pybullet_log_path_is_beside_a_sqlite_database(tmp_path) -> None:
+    from study.cli.session import pybullet_log_path
+
+    assert pybullet_log_path(str(tmp_path / "study.db")) == tmp_path / "study-pybullet.log"
+    assert pybullet_log_path(f"sqlite:///{tmp_path}/s.db") == tmp_path / "s-pybullet.log"
+    assert str(pybullet_log_path("postgresql+psycopg://u@h/ngsc")) == "logs/pybullet.log"

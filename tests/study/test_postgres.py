@@ -99,8 +99,10 @@ def test_a_study_runs_resumes_exports_and_analyses_on_postgresql(postgres, tmp_p
 
     # Ctrl-C during trial 3: stored as aborted with its reason, resumed, run again
     with pytest.raises(KeyboardInterrupt):
-        run_scheduled(url, "P01", ScriptedRunner(faults={3: ("interrupt", 40)}))
-    second = run_scheduled(url, "P01", ScriptedRunner())
+        run_scheduled(
+            url, "P01", ScriptedRunner(faults={3: ("interrupt", 40)}), allow_simulated_input=True
+        )
+    second = run_scheduled(url, "P01", ScriptedRunner(), allow_simulated_input=True)
     assert (second.completed, second.remaining) == (50, 0)
     engine = database.open_engine(url)
     try:
@@ -140,13 +142,14 @@ def test_a_study_runs_resumes_exports_and_analyses_on_postgresql(postgres, tmp_p
         result = analyze(url, tmp_path / "report", exclusions=others, figures=False)
     assert len(result.trial_metrics) == 48
     report = result.report_path.read_text()
-    assert pf.hash in report and "16 people, 0 simulated" in report
+    # P01's trials were scripted: it counts as simulated (participants.simulated)
+    assert pf.hash in report and "15 people, 1 simulated" in report
 
 
 def test_completed_and_aborted_rows_are_read_only_on_postgresql(postgres) -> None:
     url = postgres("readonly")
     init_study(url, load_protocol(PAPER_PROTOCOL))
-    run_scheduled(url, "P01", ScriptedRunner(), max_trials=1)
+    run_scheduled(url, "P01", ScriptedRunner(), max_trials=1, allow_simulated_input=True)
     engine = database.open_engine(url)
     try:
         with pytest.raises(sqlalchemy.exc.DBAPIError, match="read-only"), engine.begin() as conn:

@@ -62,8 +62,8 @@ def test_task_and_display_defaults_are_the_task_core_and_scene_defaults(
     assert paper.task_rules == TaskRules(timeout_s=paper.protocol.timing.trial_timeout_s)
     # one camera type: the protocol's [display] is the scene's camera
     cam = Camera()
-    assert (cam.distance_m, cam.yaw_deg, cam.pitch_deg) == (0.9, -90.0, -68.0)
-    assert cam.target_world_m == [0.6, 0.0, 0.0]
+    assert (cam.distance_m, cam.yaw_deg, cam.pitch_deg) == (0.5, -90.0, -65.0)
+    assert cam.target_world_m == [0.52, 0.0, 0.0] and cam.arm_opacity == 0.1
     assert SceneConfig().camera == cam
     # the paper's file writes the defaults out; without the tables they are the same
     assert paper.protocol.task == Task() and paper.protocol.display == Camera()
@@ -75,7 +75,7 @@ def test_task_and_display_defaults_are_the_task_core_and_scene_defaults(
     # and they are hashed: what participants see and the grasp rule are part of the study
     wider = mutate(paper_text, "grasp_radius_m = 0.02", "grasp_radius_m = 0.03")
     assert load_protocol(write_protocol(wider, "w.toml")).hash != paper.hash
-    closer = mutate(paper_text, "camera_distance_m = 0.9", "camera_distance_m = 0.7")
+    closer = mutate(paper_text, "camera_distance_m = 0.5", "camera_distance_m = 0.7")
     assert load_protocol(write_protocol(closer, "c.toml")).hash != paper.hash
 
 
@@ -103,7 +103,7 @@ BAD_FILES = [
     ("axes collide", "wz = { axis = 2", "wz = { axis = 1", "joystick: vy and wz both use axis 1"),
     ("ngsc range", "n_samples = 48", "n_samples = 2", "controllers.fisher: n_samples"),
     ("belief method", 'method = "distance"', 'method = "bayes"', "controllers.beliefs.method"),
-    ("bad version", 'version = "1.0.0"', 'version = "one"', "version"),
+    ("bad version", 'version = "1.1.0"', 'version = "one"', "version"),
     ("negative seed", "seed = 2020", "seed = -1", "seed"),
     ("inline overlap", "x_m = 0.36, y_m = 0.34", "x_m = 0.29, y_m = 0.21", "environments[0]"),
     ("misspelled section", "[practice]", "[practise]", "practice: required field is missing"),
@@ -117,16 +117,17 @@ BAD_FILES = [
     ),
     (
         "camera looking up",
-        "camera_pitch_deg = -68.0",
+        "camera_pitch_deg = -65.0",
         "camera_pitch_deg = 30.0",
         "display.camera_pitch_deg",
     ),
     (
         "camera target of 2 numbers",
-        "camera_target_world_m = [0.6, 0.0, 0.0]",
+        "camera_target_world_m = [0.52, 0.0, 0.0]",
         "camera_target_world_m = [0.6, 0.0]",
         "display.camera_target_world_m",
     ),
+    ("arm opacity 0", "arm_opacity = 0.1", "arm_opacity = 0.0", "display.arm_opacity"),
 ]
 
 

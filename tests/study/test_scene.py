@@ -65,3 +65,150 @@ def test_camera_image_shows_something(scene: Scene) -> None:
     img = scene.camera_image(160, 100)
     assert img.shape == (100, 160, 3)
     assert img.std() > 5
+
+
+def test_the_arm_takes_the_cameras_opacity_and_the_fingers_stay_opaque(scene: Scene) -> None:
+    from study.sim.camera import Camera
+    from study.sim.scene import FINGER_LINKS, SEE_THROUGH_LINKS
+
+    def alphas() -> dict[int, float]:
+        data = scene._p.getVisualShapeData(scene.robot, physicsClientId=scene.client)
+        return {row[1]: row[7][3] for row in data}
+
+    assert all(alphas()[k] == pytest.approx(Camera().arm_opacity) for k in SEE_THROUGH_LINKS)
+    scene.set_camera(Camera(arm_opacity=1.0))
+    assert set(alphas().values()) == {1.0}
+    scene.set_camera(Camera(arm_opacity=0.2))
+    a = alphas()
+    assert all(a[k] == pytest.approx(0.2) for k in SEE_THROUGH_LINKS)
+    assert all(a[k] == 1.0 for k in FINGER_LINKS)
+    scene.set_camera(Camera())
+
+
+# --- on-screen text --------------------------------------------------------------------
+
+#: what the runner shows: a caption, a message and a small hint, the longest wording seen
+SCREEN = [
+    ("caption", 0, "Practice 4 of 4    Mode D", 1.6),
+    (
+        "message",
+        2,
+        "Paused. Press the pause button (button 2 on the joystick) to continue the trial.",
+        1.6,
+    ),
+    ("hint", 3, "Experimenter: press X in this window to abort the trial.", 1.2),
+]
+
+
+@pytest.mark.parametrize(
+    "size_px",
+    [(640, 480), (800, 600), (1024, 640), (1280, 800), (1280, 1024), (1920, 1080), (3840, 2160)],
+)
+def test_text_stays_inside_the_window(size_px: tuple[int, int]) -> None:
+    from study.sim.camera import Camera, project, unproject
+    from study.sim.scene import TEXT_DEPTH_M, ScreenText, layout_text, text_width_px
+
+    width, height = size_px
+    texts = [ScreenText(line, text, (0, 0, 0), size) for _, line, text, size in SCREEN]
+    rows = layout_text(texts, width, height)
+    assert " ".join(r.text for r in rows).split() == " ".join(t.text for t in texts).split()
+    assert rows[0].text == SCREEN[0][2]  # a short text stays whole, its spacing kept
+    bottom = 0.0
+    cam = Camera()
+    for row in rows:
+        assert row.width_px == pytest.approx(text_width_px(row.text, row.size))
+        # the row's box: from the anchor right by its (over-estimated) width, up by its ascent
+        assert 0 <= row.u_px and row.u_px + row.width_px <= width, row
+        assert row.v_px - row.ascent_px >= bottom - 1e-9 and row.v_px <= height, row
+        bottom = row.v_px
+        # it grows with the window: the same share of the height at every size
+        assert row.size == pytest.approx(
+            next(s for _, _, t, s in SCREEN if row.text in t or t.startswith(row.text[:8]))
+            * height
+            / 800
+        )
+        # the anchor put in the world lands on that pixel, in front of the whole scene
+        anchor = unproject(cam, row.u_px, row.v_px, TEXT_DEPTH_M, width, height)
+        assert project(cam, anchor, width, height)[0] == pytest.approx(
+            [row.u_px, row.v_px, TEXT_DEPTH_M]
+        )
+    # the texts stay in the top third, above most of the task
+    assert bottom < height / 3
+
+
+def test_pybullets_font_is_never_wider_than_estimated() -> None:
+    from study.sim.scene import text_width_px
+
+    # widths measured in PyBullet's window at text size 1.0 (pixels)
+    measured = {
+        "MMMMMMMMMM": 108,
+        "WWWWWWWWWW": 129,
+        "Paused. Press the pause button to continue.": 281,
+        "Experimenter: press X in this window to abort the trial.": 349,
+        "Trial 5 of 48    Mode B": 140,
+        "0123456789": 77,
+    }
+    for text, px in measured.items():
+        assert px <= text_width_px(text, 1.0) <= 1.4 * px, text
+    assert 28 <= text_width_px("iiiiiiiiii", 1.0)  # narrow letters: a loose bound
+
+
+def test_long_text_wraps_and_ends_in_an_ellipsis() -> None:
+    from study.sim.scene import MAX_ROWS_PER_SLOT, ScreenText, layout_text
+
+    rows = layout_text([ScreenText(0, "word " * 200, (0, 0, 0), 1.6)], 640, 480)
+    assert len(rows) == MAX_ROWS_PER_SLOT and rows[-1].text.endswith("...")
+    long_word = layout_text([ScreenText(0, "x" * 300, (0, 0, 0), 1.6)], 640, 480)
+    assert all(r.u_px + r.width_px <= 640 for r in long_word)
+    lines = layout_text([ScreenText(0, "one\ntwo\tthree", (0, 0, 0), 1.6)], 640, 480)
+    assert [r.text for r in lines] == ["one", "two three"]
+
+
+def test_show_text_is_a_no_op_headless(scene: Scene) -> None:
+    scene.show_text("message", "hello", line=2)
+    assert scene.text_rows() == []
+
+
+# --- PyBullet's console output -----------------------------------------------------------
+
+CONSOLE_SCRIPT = r"""
+import sys
+from pathlib import Path
+import ngsc
+from study.sim.scene import Scene, SceneConfig
+print("before")
+scene = Scene(SceneConfig(gui=False, log_path=Path(sys.argv[1]))).connect()
+scene.set_environment(ngsc.STUDY_ENVIRONMENTS["E1"])
+print("connected")
+scene.disconnect()
+print("after", flush=True)
+"""
+
+
+def test_pybullets_console_output_goes_to_the_log(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    log = tmp_path / "logs" / "pybullet.log"
+    res = subprocess.run(
+        [sys.executable, "-c", CONSOLE_SCRIPT, str(log)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split() == ["before", "connected", "after"]  # Python's own output stays
+    assert res.stderr == ""
+    assert "pybullet build time" in log.read_text()
+
+
+def test_moving_the_robot_away_and_back_leaves_the_arm_where_it_was(scene: Scene) -> None:
+    scene.move_gripper(0.3, 0.3, 0.0)
+    before = scene.gripper_points_world()
+    scene.move_robot_away(True)
+    scene.move_gripper(0.3, 0.3, 0.0)
+    assert scene.gripper_points_world()[0][2] < -50
+    scene.move_robot_away(False)
+    scene.move_gripper(0.3, 0.3, 0.0)
+    assert scene.gripper_points_world() == pytest.approx(before)
+    assert scene.reached_height_m == pytest.approx(DEFAULT_FRAME.gripper_height_m, abs=1e-3)

@@ -24,7 +24,13 @@ from study.record import database, schema
 from study.record.schema import Participant, Trial
 from study.runtime.scripted import ScriptedRunner
 from study.runtime.session import study_status, validate_participant_code
-from tests.study.conftest import REPO, mutate, run_scheduled
+from tests.study.conftest import REPO, mutate
+from tests.study.conftest import run_scheduled as _run_scheduled
+
+
+def run_scheduled(db, code, runner, **options):
+    """`run_scheduled` as ``study run --allow-scripted``: the scripted runner is simulated input."""
+    return _run_scheduled(db, code, runner, allow_simulated_input=True, **options)
 
 
 def _trials(db, code="P01"):
@@ -143,7 +149,9 @@ KILLER = textwrap.dedent(
     import sys
     from study.runtime.scripted import ScriptedRunner
     from tests.study.conftest import run_scheduled
-    run_scheduled(sys.argv[1], "P01", ScriptedRunner(faults={4: ("sigkill", 30)}))
+    run_scheduled(
+        sys.argv[1], "P01", ScriptedRunner(faults={4: ("sigkill", 30)}), allow_simulated_input=True
+    )
     """
 )
 
@@ -247,7 +255,8 @@ def test_the_protocol_task_and_display_reach_the_runner(tmp_path, paper_text) ->
     from study.runtime.session import init_study
 
     text = mutate(paper_text, "grasp_radius_m = 0.02", "grasp_radius_m = 0.03")
-    text = mutate(text, "camera_distance_m = 0.9", "camera_distance_m = 0.75")
+    distance = load_protocol(REPO / "protocols" / "ngsc_2020.toml").protocol.display.distance_m
+    text = mutate(text, f"camera_distance_m = {distance}", "camera_distance_m = 0.75")
     protocol = tmp_path / "p.toml"
     protocol.write_text(text, encoding="utf-8")
     db = tmp_path / "study.db"

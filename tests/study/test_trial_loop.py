@@ -229,7 +229,9 @@ def test_closed_window_is_an_abort_with_a_reason(tmp_path: Path) -> None:
 def test_session_with_the_pybullet_runner_stores_samples_and_events(tmp_path: Path) -> None:
     db = tmp_path / "s.db"
     init_study(db, PAPER)
-    summary = run_scheduled(db, "P01", make_runner(device="scripted"), max_trials=5)
+    summary = run_scheduled(
+        db, "P01", make_runner(device="scripted"), max_trials=5, allow_simulated_input=True
+    )
     assert summary.completed == 5
     engine = database.open_engine(db)
     with Session(engine) as session:
@@ -276,7 +278,7 @@ def test_the_runner_takes_the_task_rules_and_camera_from_the_spec(
 
     seen: dict = {}
 
-    def fake_run_trial(scene_, device, controller, env, recorder, config, keys=None):
+    def fake_run_trial(scene_, device, controller, env, recorder, config, keys=None, **kw):
         seen["config"] = config
         seen["camera"] = scene_.config.camera
         return TrialOutcome("timeout", None)
@@ -286,11 +288,14 @@ def test_the_runner_takes_the_task_rules_and_camera_from_the_spec(
     text = PAPER.toml_text.replace(
         "grasp_radius_m = 0.02\nplace_radius_m = 0.02",
         "grasp_radius_m = 0.015\nplace_radius_m = 0.025\ngrasp_yaw_tolerance_rad = 0.4",
-    ).replace("camera_distance_m = 0.9", "camera_distance_m = 0.7")
-    text = text.replace("camera_yaw_deg = -90.0", "camera_yaw_deg = -80.0")
-    text = text.replace("camera_pitch_deg = -68.0", "camera_pitch_deg = -75.0")
+    )
+    cam0 = PAPER.protocol.display  # the protocol's own values, whatever they are now
+    text = text.replace(f"camera_distance_m = {cam0.distance_m}", "camera_distance_m = 0.7")
+    text = text.replace(f"camera_yaw_deg = {cam0.yaw_deg}", "camera_yaw_deg = -80.0")
+    text = text.replace(f"camera_pitch_deg = {cam0.pitch_deg}", "camera_pitch_deg = -75.0")
     text = text.replace(
-        "camera_target_world_m = [0.6, 0.0, 0.0]", "camera_target_world_m = [0.5, 0.1, 0.05]"
+        f"camera_target_world_m = {cam0.target_world_m}",
+        "camera_target_world_m = [0.5, 0.1, 0.05]",
     )
     pf = parse_protocol_text(text, "/tmp/changed.toml")
     spec = dataclasses.replace(
@@ -358,4 +363,4 @@ def test_the_start_screen_names_the_devices_own_trigger() -> None:
     assert "Pull the trigger to start." not in stub.texts
     from study.devices.joystick import PygameJoystick
 
-    assert PygameJoystick.start_prompt == "Pull the trigger to start."
+    assert PygameJoystick(PAPER.protocol.joystick).start_prompt == "Pull the trigger to start."
