@@ -60,6 +60,10 @@ def check_station(
             help="Protocol file (its control rate, controller, environments).", dir_okay=False
         ),
     ] = DEFAULT_PROTOCOL,
+    log: Annotated[
+        Path,
+        typer.Option(help="Where PyBullet's console output goes.", dir_okay=False),
+    ] = Path("study-pybullet.log"),
 ) -> None:
     """Measure whether this computer holds the protocol's loop rate with the real window.
 
@@ -88,7 +92,8 @@ def check_station(
     stderr = make_console(stderr=True)
     console.print(
         f"checking the station for {seconds:g} s (+1 s warm-up): {device}, window"
-        f" {size[0]}x{size[1]}, {pf.protocol.name} at {pf.protocol.timing.control_rate_hz:g} Hz",
+        f" {size[0]}x{size[1]}, {pf.protocol.name} at {pf.protocol.timing.control_rate_hz:g} Hz"
+        f" (PyBullet's console output: {log})",
         markup=False,
     )
     try:
@@ -98,6 +103,7 @@ def check_station(
             window_px=size,
             seconds=seconds,
             warn=lambda message: stderr.print(message, markup=False),
+            log_path=log,
         )
     except errors.Error as e:
         fail(e)

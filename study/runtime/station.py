@@ -43,6 +43,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -325,8 +326,12 @@ def check_station(
     warmup_s: float = 1.0,
     criteria: StationCriteria = StationCriteria(),
     warn: Callable[[str], None] | None = None,
+    log_path: Path | None = None,
 ) -> StationCheck:
     """Run the trial loop in the real window with ``device`` for ``seconds``; the measurements.
+
+    ``log_path`` takes PyBullet's console output (`study.sim.scene.SceneConfig.log_path`),
+    as in ``study run``; None leaves it on the terminal.
 
     Raises `study.errors.SceneError` ("no display: ...") without a display,
     `study.errors.DeviceError` without the device. ``warn`` gets the loop's
@@ -355,7 +360,13 @@ def check_station(
         busy = BusyInput(real, Sweep(speed_m_s=p.joystick.max_speed_m_s))
         width, height = window_px
         scene = Scene(
-            SceneConfig(gui=True, window_width_px=width, window_height_px=height)
+            SceneConfig(
+                gui=True,
+                window_width_px=width,
+                window_height_px=height,
+                window_title=f"{p.name}: station check",
+                log_path=log_path,
+            )
         ).connect()
         scene.set_environment(env)
         scene.set_camera(p.display)

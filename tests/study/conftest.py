@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import shutil
+import socket
+import subprocess
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -53,3 +60,42 @@ def run_scheduled(db, code, runner, **options):
     """`run_participant` under the protocol ``code`` was scheduled from (as `study run`)."""
     pf = load_protocol(scheduled_protocol_path(db, code))
     return run_participant(db, code, runner, pf, **options)
+
+
+@contextlib.contextmanager
+def virtual_display(width_px: int, height_px: int, first: int = 99) -> Iterator[str]:
+    """A fresh Xvfb screen of that size for the block: its DISPLAY name (``":99"``).
+
+    Skips without Xvfb, except in CI, where it fails. The display is ready
+    when its socket accepts a connection (Xvfb is slow to start on a loaded
+    machine); one that does not within 30 s fails the test with that reason.
+    """
+    xvfb = shutil.which("Xvfb")
+    if xvfb is None:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail("Xvfb is missing in CI: apt-get install -y xvfb")
+        pytest.skip("Xvfb is not installed (apt-get install -y xvfb)")
+    for n in range(first, first + 100):
+        if not Path(f"/tmp/.X11-unix/X{n}").exists() and not Path(f"/tmp/.X{n}-lock").exists():
+            break
+    proc = subprocess.Popen(
+        [xvfb, f":{n}", "-screen", "0", f"{width_px}x{height_px}x24", "-nolisten", "tcp"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        socket_path = f"/tmp/.X11-unix/X{n}"
+        deadline = time.monotonic() + 30.0
+        while True:
+            if proc.poll() is not None:
+                pytest.fail(f"Xvfb :{n} exited with code {proc.returncode} at start")
+            with contextlib.suppress(OSError), socket.socket(socket.AF_UNIX) as probe:
+                probe.connect(socket_path)
+                break
+            if time.monotonic() > deadline:
+                pytest.fail(f"Xvfb :{n} did not accept connections within 30 s")
+            time.sleep(0.05)
+        yield f":{n}"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)

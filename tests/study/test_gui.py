@@ -8,14 +8,14 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from tests.study.conftest import virtual_display
 
 pytestmark = [pytest.mark.gui, pytest.mark.slow]
 
@@ -114,36 +114,10 @@ scene.disconnect()
 """
 
 
-def _xvfb() -> str:
-    path = shutil.which("Xvfb")
-    if path is None:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail("Xvfb is missing in CI: apt-get install -y xvfb")
-        pytest.skip("Xvfb is not installed (apt-get install -y xvfb)")
-    return path
-
-
 @pytest.fixture
 def display():
-    xvfb = _xvfb()
-    for n in range(99, 140):
-        if not Path(f"/tmp/.X11-unix/X{n}").exists() and not Path(f"/tmp/.X{n}-lock").exists():
-            break
-    disp = f":{n}"
-    proc = subprocess.Popen(
-        [xvfb, disp, "-screen", "0", f"{SCREEN_PX[0]}x{SCREEN_PX[1]}x24", "-nolisten", "tcp"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    for _ in range(100):
-        if Path(f"/tmp/.X11-unix/X{n}").exists():
-            break
-        time.sleep(0.05)
-    try:
+    with virtual_display(SCREEN_PX[0], SCREEN_PX[1], first=99) as disp:
         yield disp
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
 
 
 def _run(script: str, display: str, *args: str) -> subprocess.CompletedProcess[str]:

@@ -7,12 +7,9 @@ screen's size is measured once for real under Xvfb at a known size.
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 import typer
@@ -33,7 +30,7 @@ from study.runtime.teleop import PyBulletRunner
 from study.runtime.trial_loop import KeyBuffer, LoopConfig, run_trial
 from study.sim import display
 from study.sim.scene import Scene, SceneConfig
-from tests.study.conftest import PAPER_PROTOCOL, REPO
+from tests.study.conftest import PAPER_PROTOCOL, REPO, virtual_display
 
 PAPER = load_protocol(PAPER_PROTOCOL)
 MAPPING = PAPER.protocol.joystick
@@ -370,36 +367,10 @@ def test_no_display_is_one_line_with_the_fix(study_db, monkeypatch) -> None:
 # --- one real measurement under Xvfb ------------------------------------------------------
 
 
-def _xvfb() -> str:
-    path = shutil.which("Xvfb")
-    if path is None:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail("Xvfb is missing in CI: apt-get install -y xvfb")
-        pytest.skip("Xvfb is not installed (apt-get install -y xvfb)")
-    return path
-
-
 @pytest.fixture
 def xvfb_1600x900() -> Iterator[str]:
-    xvfb = _xvfb()
-    for n in range(140, 170):
-        if not Path(f"/tmp/.X11-unix/X{n}").exists() and not Path(f"/tmp/.X{n}-lock").exists():
-            break
-    disp = f":{n}"
-    proc = subprocess.Popen(
-        [xvfb, disp, "-screen", "0", "1600x900x24", "-nolisten", "tcp"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    for _ in range(100):
-        if Path(f"/tmp/.X11-unix/X{n}").exists():
-            break
-        time.sleep(0.05)
-    try:
+    with virtual_display(1600, 900, first=140) as disp:
         yield disp
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
 
 
 @pytest.mark.gui

@@ -10,11 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import shutil
 import subprocess
 import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,7 +31,7 @@ from study.runtime.station import (
     measured,
 )
 from study.sim.scene import Scene
-from tests.study.conftest import PAPER_PROTOCOL, REPO
+from tests.study.conftest import PAPER_PROTOCOL, REPO, virtual_display
 
 cli = CliRunner()
 RATE = 30.0
@@ -178,36 +175,10 @@ def test_help_and_bad_options() -> None:
 # --- the real window under Xvfb, through the CLI --------------------------------------------
 
 
-def _xvfb() -> str:
-    path = shutil.which("Xvfb")
-    if path is None:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail("Xvfb is missing in CI: apt-get install -y xvfb")
-        pytest.skip("Xvfb is not installed (apt-get install -y xvfb)")
-    return path
-
-
 @pytest.fixture
 def display():
-    xvfb = _xvfb()
-    for n in range(120, 140):
-        if not Path(f"/tmp/.X11-unix/X{n}").exists() and not Path(f"/tmp/.X{n}-lock").exists():
-            break
-    disp = f":{n}"
-    proc = subprocess.Popen(
-        [xvfb, disp, "-screen", "0", "1024x640x24", "-nolisten", "tcp"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    for _ in range(100):
-        if Path(f"/tmp/.X11-unix/X{n}").exists():
-            break
-        time.sleep(0.05)
-    try:
+    with virtual_display(1024, 640, first=120) as disp:
         yield disp
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
 
 
 @pytest.mark.gui
