@@ -175,6 +175,8 @@ def run(
 
     try:
         validate_participant_code(participant)
+        if runner == "pybullet" and (device or "joystick") != "scripted":
+            require_display()  # before the screen is measured (SDL prints its own complaint)
         window_px = _window_size(window) if runner == "pybullet" else None
         # the file given, or the one the participant was scheduled from, read again
         # now (so an edit is noticed) and compared with the participant's hash
@@ -185,8 +187,6 @@ def run(
     try:
         options: dict[str, object] = {}
         if runner == "pybullet":
-            if (device or "joystick") != "scripted":
-                require_display()
             options.update(window_px=window_px, joystick=pf.protocol.joystick)
             options.update(notify=tell, warn=tell)
             # the study's name, not its title (which may name the methods under test)

@@ -36,11 +36,7 @@ Example::
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import dataclasses
-import os
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,7 +51,7 @@ from study.config.protocol import ProtocolFile
 from study.devices.base import DeviceAction, InputDevice, Observation
 from study.devices.joystick import PygameJoystick
 from study.devices.keyboard import KeyboardDevice
-from study.errors import Error, SceneError
+from study.errors import Error
 from study.record import schema
 from study.record.recorder import TrialRecorder
 from study.runtime.trial_loop import (
@@ -66,7 +62,7 @@ from study.runtime.trial_loop import (
     RateMonitor,
     run_trial,
 )
-from study.sim.display import has_display
+from study.sim.display import require_display
 from study.sim.scene import Scene, SceneConfig
 
 STATION_DEVICES: tuple[str, ...] = ("joystick", "keyboard")
@@ -244,42 +240,6 @@ class BusyInput(InputDevice):
         return DeviceAction(self.sweep(observation))
 
 
-def display_problem() -> str | None:
-    """Why no window can open here (one line with the fix), or None if one can.
-
-    PyBullet's GUI ends the process when it cannot reach an X server, so
-    this is asked first: a display at all (`study.sim.display.has_display`),
-    and on Linux with ``DISPLAY`` set, that its X server answers (asked
-    through libX11 when it is installed).
-    """
-    if not has_display():
-        return (
-            "no display: the check needs the participant's window; run it on the station's"
-            " desktop, or under a virtual screen with `xvfb-run -a study check-station ...`"
-        )
-    display = os.environ.get("DISPLAY", "")
-    if not sys.platform.startswith("linux") or not display:
-        return None
-    name = ctypes.util.find_library("X11")
-    if name is None:
-        return None
-    try:
-        x11 = ctypes.CDLL(name)
-    except OSError:
-        return None
-    x11.XOpenDisplay.restype = ctypes.c_void_p
-    x11.XOpenDisplay.argtypes = [ctypes.c_char_p]
-    handle = x11.XOpenDisplay(display.encode())
-    if not handle:
-        return (
-            f"no display: cannot connect to the X server at DISPLAY={display!r}; start it, or"
-            " set DISPLAY to the station's screen"
-        )
-    x11.XCloseDisplay.argtypes = [ctypes.c_void_p]
-    x11.XCloseDisplay(handle)
-    return None
-
-
 def heaviest_environment(pf: ProtocolFile) -> Environment:
     """The protocol's study environment with the most objects (the most goals for NG)."""
     envs = [pf.protocol.environment(n) for n in pf.protocol.design.environments]
@@ -341,9 +301,7 @@ def check_station(
         raise Error(f"device must be one of {', '.join(STATION_DEVICES)}, got {device!r}")
     if not seconds > 0:
         raise Error(f"seconds must be > 0, got {seconds}")
-    problem = display_problem()
-    if problem is not None:
-        raise SceneError(problem)
+    require_display("study check-station")
     from study.runtime.teleop import make_policy  # the policy of the runner, and its fallback
 
     p = pf.protocol

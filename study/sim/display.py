@@ -1,9 +1,10 @@
 """The station's display: is there one for the participant's window, and how big is its screen.
 
-`require_display` is what ``study run`` calls before it opens a window:
-on Linux a window needs an X or Wayland session (``DISPLAY`` or
-``WAYLAND_DISPLAY``); without one PyBullet would fail with "cannot connect
-to X server" and no hint. `screen_size_px` is the size of the screen the
+`require_display` is what ``study run`` and ``study check-station`` call
+before they open a window: on Linux a window needs an X or Wayland session
+(``DISPLAY`` or ``WAYLAND_DISPLAY``) and, with ``DISPLAY``, an X server
+that answers; without one PyBullet would fail with "cannot connect to X
+server" and no hint. `screen_size_px` is the size of the screen the
 window opens on, which bounds ``--window`` and is stored with each attempt
 (``trials.screen_px``).
 
@@ -28,9 +29,11 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import os
 import sys
 from collections.abc import Mapping
+from typing import Any
 
 from study.errors import SceneError
 
@@ -42,10 +45,16 @@ MIN_WINDOW_PX = 64
 #: SDL's video drivers that draw nowhere (their "screen" size is made up)
 _HEADLESS_DRIVERS = frozenset({"dummy", "offscreen", "evdev"})
 
-NO_DISPLAY_MESSAGE = (
-    "no display for the participant's window: run study run in a desktop session, or under a"
-    " virtual screen with `xvfb-run -a study run ...`"
-)
+
+def no_display_message(command: str = "study run") -> str:
+    """The one line a ``command`` that needs a window prints without a display, with the fix."""
+    return (
+        f"no display for the participant's window: run {command} in a desktop session, or"
+        f" under a virtual screen with `xvfb-run -a {command} ...`"
+    )
+
+
+NO_DISPLAY_MESSAGE = no_display_message()
 
 
 def has_display(environ: Mapping[str, str] | None = None, platform: str | None = None) -> bool:
@@ -58,10 +67,37 @@ def has_display(environ: Mapping[str, str] | None = None, platform: str | None =
     return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
 
 
-def require_display() -> None:
-    """Return if a window can be opened, else raise `SceneError` with the fix (one line)."""
+def display_problem(command: str = "study run") -> str | None:
+    """Why no window can open here (one line with the fix), or None if one can.
+
+    PyBullet's GUI ends the process when it cannot reach an X server, so
+    this is asked before a window opens: a display at all (`has_display`),
+    and on Linux with ``DISPLAY`` set, that its X server answers (asked
+    through libX11 when it is installed).
+    """
     if not has_display():
-        raise SceneError(NO_DISPLAY_MESSAGE)
+        return no_display_message(command)
+    display = os.environ.get("DISPLAY", "")
+    if not sys.platform.startswith("linux") or not display:
+        return None
+    x11 = _libx11()
+    if x11 is None:
+        return None
+    handle = x11.XOpenDisplay(display.encode())
+    if not handle:
+        return (
+            f"no display: cannot connect to the X server at DISPLAY={display!r}; start it, or"
+            " set DISPLAY to the station's screen"
+        )
+    x11.XCloseDisplay(handle)
+    return None
+
+
+def require_display(command: str = "study run") -> None:
+    """Return if a window can be opened, else raise `SceneError` with the fix (one line)."""
+    problem = display_problem(command)
+    if problem is not None:
+        raise SceneError(problem)
 
 
 def screen_size_px() -> tuple[int, int] | None:
@@ -111,8 +147,9 @@ def _sdl_screen_size() -> tuple[int, int] | None:
     return int(width), int(height)
 
 
-def _x11_screen_size() -> tuple[int, int] | None:
-    """The X server's default screen (``DISPLAY``) through Xlib, by ctypes; None if unavailable."""
+@functools.cache
+def _libx11() -> Any:
+    """libX11 by ctypes with the few functions used here typed; None without it."""
     name = ctypes.util.find_library("X11")
     if name is None:
         return None
@@ -126,6 +163,14 @@ def _x11_screen_size() -> tuple[int, int] | None:
     x11.XDisplayWidth.argtypes = [ctypes.c_void_p, ctypes.c_int]
     x11.XDisplayHeight.argtypes = [ctypes.c_void_p, ctypes.c_int]
     x11.XCloseDisplay.argtypes = [ctypes.c_void_p]
+    return x11
+
+
+def _x11_screen_size() -> tuple[int, int] | None:
+    """The X server's default screen (``DISPLAY``) through Xlib, by ctypes; None if unavailable."""
+    x11 = _libx11()
+    if x11 is None:
+        return None
     dpy = x11.XOpenDisplay(None)
     if not dpy:
         return None

@@ -132,7 +132,7 @@ def test_the_unattended_input_reads_the_device_and_always_moves() -> None:
 
 def test_the_check_runs_the_real_loop_headless(monkeypatch: pytest.MonkeyPatch) -> None:
     """The library function end to end with the keyboard, the window swapped for DIRECT."""
-    monkeypatch.setattr(station, "display_problem", lambda: None)
+    monkeypatch.setattr(station, "require_display", lambda *_: None)
     monkeypatch.setattr(
         station, "Scene", lambda config: Scene(dataclasses.replace(config, gui=False))
     )
@@ -160,7 +160,7 @@ def test_without_a_display_it_fails_with_one_line(monkeypatch: pytest.MonkeyPatc
     res = cli.invoke(app, ["check-station", "--device", "keyboard", "--seconds", "1"])
     assert res.exit_code == 1
     (line,) = res.stderr.strip().splitlines()
-    assert line.startswith("error: no display: ") and "xvfb-run" in line
+    assert line.startswith("error: no display") and "xvfb-run -a study check-station" in line
 
 
 def test_help_and_bad_options() -> None:
