@@ -28,19 +28,10 @@ import time
 
 import ngsc
 from study.config.protocol import DEFAULT_PROTOCOL, load_protocol
-from study.sim.camera import Camera
 from study.sim.scene import Scene, SceneConfig
-from study.sim.visibility import VisibilityReport, measure_visibility
+from study.sim.visibility import PROTOCOL_1_0_CAMERA, VisibilityReport, measure_visibility
 
-EARLIER = Camera.model_validate(
-    {
-        "camera_distance_m": 0.9,
-        "camera_yaw_deg": -90.0,
-        "camera_pitch_deg": -68.0,
-        "camera_target_world_m": [0.6, 0.0, 0.0],
-        "arm_opacity": 1.0,
-    }
-)
+EARLIER = PROTOCOL_1_0_CAMERA
 
 
 def _rows(label: str, reports: list[VisibilityReport]) -> list[str]:

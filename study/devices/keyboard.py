@@ -16,6 +16,10 @@ KEY_IS_DOWN = 1
 KEY_WAS_TRIGGERED = 2
 B3G_LEFT_ARROW, B3G_RIGHT_ARROW, B3G_UP_ARROW, B3G_DOWN_ARROW = 65295, 65296, 65297, 65298
 
+#: the experimenter's abort key in the participant's window (a paused trial, a start
+#: screen), whatever the participant's device
+ABORT_KEY = ord("x")
+
 
 class KeyboardDevice(InputDevice):
     """The keyboard of the PyBullet window: arrows move, A/D turn, space grasps, P pauses.
@@ -72,5 +76,5 @@ class KeyboardDevice(InputDevice):
             map_axes(axes, self.mapping),
             grasp=pressed(" "),
             pause=pressed("p"),
-            abort=pressed("x"),
+            abort=bool(keys.get(ABORT_KEY, 0) & KEY_WAS_TRIGGERED),
         )

@@ -242,7 +242,7 @@ class BusyInput(InputDevice):
 
 def heaviest_environment(pf: ProtocolFile) -> Environment:
     """The protocol's study environment with the most objects (the most goals for NG)."""
-    envs = [pf.protocol.environment(n) for n in pf.protocol.design.environments]
+    envs = [pf.environments[n] for n in pf.protocol.design.environments]
     return max(envs, key=lambda e: len(e.objects))
 
 

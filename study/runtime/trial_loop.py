@@ -60,7 +60,7 @@ from ngsc.task import (
     timed_out,
 )
 from study.devices.base import DeviceAction, InputDevice, Observation
-from study.devices.keyboard import KEY_WAS_TRIGGERED
+from study.devices.keyboard import ABORT_KEY, KEY_WAS_TRIGGERED
 from study.errors import TrialAborted
 from study.record.recorder import LoopTiming, TrialOutcome, TrialRecorder
 from study.sim.scene import Scene
@@ -212,9 +212,6 @@ class KeyBuffer:
         """X went down in the window this step: the experimenter's abort, whatever the device."""
         return bool(self.events.get(ABORT_KEY, 0) & KEY_WAS_TRIGGERED)
 
-
-#: the experimenter's abort key in the participant's window (a paused trial, a start screen)
-ABORT_KEY = ord("x")
 
 # The participant's screen: the device's own words (`InputDevice.pause_message`,
 # `InputDevice.unplugged_message`, `InputDevice.controls`) and these. Nothing meant for

@@ -322,3 +322,16 @@ def _fraction_by_rays(camera: Camera, frame: TableFrame, width: int, height: int
             x, y = frame.to_table(float(hit[0]), float(hit[1]))
             hits += int(ws.x_min_m <= x <= ws.x_max_m and ws.y_min_m <= y <= ws.y_max_m)
     return hits / (len(us) * len(vs))
+
+
+#: the participant's camera of protocol 1.0.0 (opaque arm), which hid the task; the
+#: reference the protocol's camera is measured against (benchmarks/visibility.py, tests)
+PROTOCOL_1_0_CAMERA = Camera.model_validate(
+    {
+        "camera_distance_m": 0.9,
+        "camera_yaw_deg": -90.0,
+        "camera_pitch_deg": -68.0,
+        "camera_target_world_m": [0.6, 0.0, 0.0],
+        "arm_opacity": 1.0,
+    }
+)

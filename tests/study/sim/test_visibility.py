@@ -24,18 +24,14 @@ from study.sim.camera import (
 )
 from study.sim.ik import DEFAULT_FRAME
 from study.sim.scene import Scene, SceneConfig
-from study.sim.visibility import grid_positions, measure_visibility, workspace_fraction
-
-#: the camera of protocol 1.0.0, before the view was changed
-EARLIER = Camera.model_validate(
-    {
-        "camera_distance_m": 0.9,
-        "camera_yaw_deg": -90.0,
-        "camera_pitch_deg": -68.0,
-        "camera_target_world_m": [0.6, 0.0, 0.0],
-        "arm_opacity": 1.0,
-    }
+from study.sim.visibility import (
+    PROTOCOL_1_0_CAMERA,
+    grid_positions,
+    measure_visibility,
+    workspace_fraction,
 )
+
+EARLIER = PROTOCOL_1_0_CAMERA
 
 
 def _table(reports) -> str:
