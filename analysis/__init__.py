@@ -3,10 +3,11 @@
 Reads the database only (any SQLAlchemy URL), never the simulator.
 
 - `analysis.load`: the schema, read into long DataFrames.
-- `analysis.metrics`: per-trial duration, travel distance, proximity, cosine distance.
+- `analysis.metrics`: per-trial duration, travel distance, proximity, cosine distance,
+  and safety (whether, how deep and how long the gripper entered the obstacle).
 - `analysis.stats`: repeated-measures ANOVA, Mauchly, Greenhouse-Geisser, effect
   sizes, Holm pairwise tests, Friedman, MixedLM for missing cells.
-- `analysis.tables`, `analysis.figures`: Table I, boxplots, trajectories.
+- `analysis.tables`, `analysis.figures`: Table I, the Safety table, boxplots, trajectories.
 - `analysis.report`: `analyze(db_url, out_dir, ...)`, which writes everything.
 - `analysis.cli`: `analyze_command`, the ``study analyze`` command.
 - `analysis.synthetic`: made-up databases with the schema, for tests and benchmarks.

@@ -103,7 +103,7 @@ def analyze_command(
         bool, typer.Option("--progress/--no-progress", help="Progress bar while loading.")
     ] = True,
 ) -> None:
-    """Write Table I, the ANOVA and post-hoc tables, the figures and report.md.
+    """Write Table I, the Safety table, the ANOVA and post-hoc tables, the figures and report.md.
 
     Example: study analyze --db study.db --out report/ --by-set
 

@@ -9,7 +9,7 @@ Tables and columns used (the schema of ``study/record/schema.py``):
 - ``trials``: ``id``, ``participant_id``, ``set_index``, ``episode_index``,
   ``method``, ``environment``, ``practice``, ``status``, ``attempt``,
   ``reason``, ``outcome``, ``success``, ``duration_s``
-- ``samples``: ``trial_id``, ``step``, ``x_m``, ``y_m``,
+- ``samples``: ``trial_id``, ``step``, ``t_s``, ``x_m``, ``y_m``,
   ``user_vx``, ``user_vy``, ``cmd_vx``, ``cmd_vy``, ``obstacle_distance_m``
 - ``environments``: ``study_id``, ``name``, ``spec`` (JSON text)
 
@@ -87,6 +87,7 @@ TRIAL_OPTIONAL_COLUMNS: tuple[str, ...] = (
 SAMPLE_COLUMNS: tuple[str, ...] = (
     "trial_id",
     "step",
+    "t_s",
     "x_m",
     "y_m",
     "user_vx",

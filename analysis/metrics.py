@@ -1,4 +1,4 @@
-"""Per-trial metrics of Section VIII: duration, travel distance, proximity, cosine distance.
+"""Per-trial metrics of Section VIII (duration, travel, proximity, cosine distance) and safety.
 
 Definitions (all planar, in the table frame):
 
@@ -24,6 +24,29 @@ Definitions (all planar, in the table frame):
   so a reader can see how often it happened. Table I reports it x 1e-2
   (column ``cosine_e2`` = 100 x distance).
 - **success** / **timeout**: from ``trials.outcome``.
+
+Safety (not in the paper; :data:`SAFETY_METRICS`): whether, how deep and how
+long the gripper entered the obstacle. Like the proximity metric, it is about
+the gripper *centre* and the same distance ``d`` (``obstacle_distance_m``,
+NULL samples from the spec): a sample is **inside** when ``d < -ENTRY_EPS_M``
+(1 nm, only to absorb floating-point round-off of the distance). The fingers
+reach a few centimetres beyond the centre, so they can touch the pole while
+the centre stays outside: these measures are a lower bound of contact, not a
+collision detector.
+
+- **entered** (bool): some sample of the trial was inside. A path that grazes
+  the surface (``d`` reaching exactly 0, or staying ``>= 0``) did not enter.
+  NA when the trial has no distance at all (no samples, no obstacle in the
+  spec).
+- **depth** (cm): the deepest penetration, ``max(-d, 0)`` over the trial,
+  times 100; 0 when the trial did not enter.
+- **time inside** (s): the summed duration of the samples inside. A sample
+  lasts until the next sample's ``t_s`` (the state it records holds until
+  the next step); the last sample of a trial has no next one and lasts as
+  long as the interval before it (the loop's period where the trial ended,
+  which a trial-wide median would smooth over when the loop slowed down).
+  0 when the trial did not enter; NaN when it entered but a duration is
+  unknown (``t_s`` absent or NULL, or a trial of one sample).
 """
 
 from __future__ import annotations
@@ -34,6 +57,8 @@ import numpy as np
 import pandas as pd
 
 INPUT_EPS = 1e-9
+#: a sample is inside the obstacle when its surface distance is below -ENTRY_EPS_M (m)
+ENTRY_EPS_M = 1e-9
 
 METRICS: tuple[str, ...] = ("duration_s", "travel_cm", "proximity_cm", "cosine_e2")
 """The four metrics of Table I, in the paper's column order."""
@@ -55,6 +80,25 @@ METRIC_LONG_NAMES: dict[str, str] = {
     "travel_cm": "travel distance",
     "proximity_cm": "minimum proximity to the obstacle",
     "cosine_e2": "cosine distance",
+}
+
+SAFETY_METRICS: tuple[str, ...] = ("entered", "depth_cm", "time_inside_s")
+"""The per-trial safety measures (not in the paper's Table I; see the module docstring)."""
+
+SAFETY_LABELS: dict[str, str] = {
+    "entered": "Entered",
+    "depth_cm": "Depth",
+    "time_inside_s": "Time inside",
+}
+SAFETY_UNITS: dict[str, str] = {
+    "entered": "% of trials",
+    "depth_cm": "cm",
+    "time_inside_s": "s",
+}
+SAFETY_LONG_NAMES: dict[str, str] = {
+    "entered": "share of trials in which the gripper centre entered the obstacle",
+    "depth_cm": "depth of an entry (a trial's deepest penetration of the gripper centre)",
+    "time_inside_s": "time the gripper centre spent inside the obstacle",
 }
 
 
@@ -117,8 +161,11 @@ def trial_metrics(
     ``method``, ``environment``, ``set_index``, ``episode_index``,
     ``attempt``), ``outcome``, ``success``, ``timeout``, the four
     :data:`METRICS`, ``cosine_dist`` (unscaled), ``n_samples``,
-    ``n_input_steps`` and ``n_zero_cmd_steps``. A trial without samples has
-    NaN metrics and ``n_samples`` 0; it is kept, not dropped.
+    ``n_input_steps`` and ``n_zero_cmd_steps``, and the three
+    :data:`SAFETY_METRICS` (``entered`` a nullable boolean). A trial without
+    samples has NaN metrics (``entered`` NA) and ``n_samples`` 0; it is
+    kept, not dropped. ``samples`` without a ``t_s`` column give NaN
+    ``time_inside_s`` for the trials that entered.
     """
     analysed = trials[
         (trials["status"] == "completed") & ~trials["practice"].fillna(False).astype(bool)
@@ -151,6 +198,7 @@ def trial_metrics(
     out["n_input_steps"] = out["n_input_steps"].fillna(0).astype(int)
     out["n_zero_cmd_steps"] = out["n_zero_cmd_steps"].fillna(0).astype(int)
     out["cosine_e2"] = 100.0 * out["cosine_dist"]
+    out["entered"] = out["entered"].astype("boolean")
     return out
 
 
@@ -169,9 +217,12 @@ def _sample_metrics(
         "cosine_dist",
         "n_input_steps",
         "n_zero_cmd_steps",
+        *SAFETY_METRICS,
     ]
     if s.empty:
-        return pd.DataFrame({c: pd.Series(dtype=float) for c in columns})
+        frame = pd.DataFrame({c: pd.Series(dtype=float) for c in columns})
+        frame["entered"] = frame["entered"].astype("boolean")
+        return frame
     if not s["trial_id"].is_monotonic_increasing:
         s = s.sort_values(["trial_id", "step"], kind="stable")
     tid = s["trial_id"].to_numpy()
@@ -201,6 +252,8 @@ def _sample_metrics(
     sum_d = np.add.reduceat(np.where(has_input, d, 0.0), starts)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_d = np.where(n_input > 0, sum_d / np.maximum(n_input, 1), np.nan)
+    t = s["t_s"].to_numpy(dtype=float) if "t_s" in s else np.full(len(s), np.nan)
+    entered, depth_m, inside_s = _safety(obstacle_d, proximity_m, t, starts, counts)
     return pd.DataFrame(
         {
             "trial_id": ids,
@@ -210,7 +263,40 @@ def _sample_metrics(
             "cosine_dist": mean_d,
             "n_input_steps": n_input,
             "n_zero_cmd_steps": np.add.reduceat(zero_cmd.astype(np.int64), starts),
+            "entered": entered,
+            "depth_cm": 100.0 * depth_m,
+            "time_inside_s": inside_s,
         }
+    )
+
+
+def _safety(
+    obstacle_d: np.ndarray,
+    proximity_m: np.ndarray,
+    t_s: np.ndarray,
+    starts: np.ndarray,
+    counts: np.ndarray,
+) -> tuple[pd.arrays.BooleanArray, np.ndarray, np.ndarray]:
+    """Per trial: entered (NA without any distance), depth (m) and time inside (s).
+
+    ``obstacle_d`` and ``t_s`` are per sample, trials contiguous from
+    ``starts`` with ``counts`` samples; ``proximity_m`` is the per-trial
+    minimum of ``obstacle_d``. See the module docstring for the definitions.
+    """
+    inside = obstacle_d < -ENTRY_EPS_M  # NaN is not inside
+    known = np.logical_or.reduceat(np.isfinite(obstacle_d), starts)
+    entered = np.logical_or.reduceat(inside, starts)
+    # Each sample lasts until the next one; a trial's last sample as long as the one before.
+    step = np.diff(t_s)
+    duration = np.r_[step, np.nan]
+    ends = starts + counts - 1
+    duration[ends] = np.where(counts > 1, np.r_[np.nan, step][ends], np.nan)
+    inside_s = np.add.reduceat(np.where(inside, duration, 0.0), starts)
+    depth_m = np.where(entered, -proximity_m, 0.0)
+    return (
+        pd.array(np.where(known, entered, pd.NA), dtype="boolean"),
+        np.where(known, depth_m, np.nan),
+        np.where(known, inside_s, np.nan),
     )
 
 

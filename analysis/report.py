@@ -22,6 +22,13 @@ without timing (scripted input, older databases) are never slow. Every participa
 the database is expected under every method: an empty participant x method
 cell is never dropped silently (see :mod:`analysis.stats`). Exclusions are
 explicit, with a reason, and listed in the report.
+
+Safety (not in the paper): whether, how deep and how long the gripper centre
+entered the obstacle (:mod:`analysis.metrics`), in a Safety table beside
+Table I with its statistics (:func:`analysis.stats.analyse_safety`). It
+counts every completed trial that is not excluded, timeouts and slow trials
+included: an entry during a failed or slow trial is still an entry, so the
+failure and slow-trial policies of the four metrics do not apply to it.
 """
 
 from __future__ import annotations
@@ -40,8 +47,23 @@ from analysis import figures as plots
 from analysis import tables
 from analysis.errors import AnalysisWarning, InvalidOptionError, NoDataError
 from analysis.load import StudyData, load_study
-from analysis.metrics import METRIC_LONG_NAMES, METRIC_UNITS, METRICS, trial_metrics
-from analysis.stats import MISSING_POLICIES, MetricStats, MissingPolicy, analyse_metric
+from analysis.metrics import (
+    METRIC_LONG_NAMES,
+    METRIC_UNITS,
+    METRICS,
+    SAFETY_LONG_NAMES,
+    SAFETY_UNITS,
+    trial_metrics,
+)
+from analysis.stats import (
+    MISSING_POLICIES,
+    MetricStats,
+    MissingPolicy,
+    SafetyStats,
+    analyse_metric,
+    analyse_safety,
+    safety_cell_means,
+)
 
 FailurePolicy = Literal["exclude", "include"]
 FAILURE_POLICIES: tuple[str, ...] = ("exclude", "include")
@@ -109,6 +131,11 @@ class AnalysisResult:
     cell_means: pd.DataFrame
     table_one: pd.DataFrame
     stats: dict[str, MetricStats]
+    #: the Safety table, one row per method (`analysis.tables.SAFETY_TABLE_COLUMNS`)
+    safety_table: pd.DataFrame
+    #: the safety measures per participant x method (`analysis.stats.safety_cell_means`)
+    safety_cells: pd.DataFrame
+    safety_stats: SafetyStats
     breakdowns: list[Breakdown] = field(default_factory=list)
 
 
@@ -130,7 +157,10 @@ def analyze(
     """Analyse the study in ``db_url`` and write the report into ``out_dir``; return the result.
 
     Writes ``table1.{md,tex,csv}``, ``anova.{md,csv}``, ``posthoc.{md,csv}``,
-    ``friedman.csv``, ``trial_metrics.csv``, ``cell_means.csv``, the four
+    ``friedman.csv``, the Safety table ``safety.{md,tex,csv}`` with
+    ``safety_cells.csv`` and its tests (``safety_cochran.csv``,
+    ``safety_friedman.csv``, ``safety_anova.csv``, ``safety_posthoc.csv``,
+    when anything entered), ``trial_metrics.csv``, ``cell_means.csv``, the four
     ``boxplot_*.png``, ``trajectories_<env>.png`` per environment, optional
     ``by_set/`` and ``by_environment/`` breakdowns, and ``report.md`` linking
     exactly these files (``figures=False`` skips the PNGs). ``exclude_not_run``
@@ -214,8 +244,23 @@ def analyze(
     notes += _merge_metric_notes(stats)
     table = tables.table_one(cell_means, levels=levels)
 
+    # Safety: every completed trial that is not excluded (module docstring).
+    metrics["safety_used"] = metrics["excluded_reason"].isna()
+    no_distance = metrics["safety_used"] & metrics["entered"].isna()
+    if no_distance.any():
+        notes.append(
+            f"{int(no_distance.sum())} trial(s) have no obstacle distance (no samples, or none "
+            "in the samples nor the environment's spec) and are not in the Safety table: "
+            + ", ".join(map(str, metrics.loc[no_distance, "trial_id"].head(20)))
+        )
+    safety_cells = safety_cell_means(metrics[metrics["safety_used"]], subjects, levels)
+    safety_stats = analyse_safety(safety_cells, levels=levels, missing=missing)
+    safety = tables.safety_table(safety_cells, levels=levels)
+
     files: list[Path] = []
     files += _write_tables(out, "", table, stats)
+    safety_files = _write_safety(out, safety, safety_cells, safety_stats)
+    files += safety_files
     files.append(_write(out / "trial_metrics.csv", metrics.to_csv(index=False)))
     files.append(_write(out / "cell_means.csv", cell_means.to_csv(index=False)))
     if figures:
@@ -252,9 +297,10 @@ def analyze(
         say(f"WARNING: {note}")
 
     report_path = out / "report.md"
+    safety_lines = _safety_section(metrics, safety, safety_stats, safety_files, out)
     text = _report_text(
         study, metrics, cell_means, table, stats, breakdowns, files, notes, exclusions,
-        failures, missing, levels, out, slow_trials,
+        failures, missing, levels, out, slow_trials, safety_lines,
     )  # fmt: skip
     _write(report_path, text)
     say(f"Wrote {len(files) + 1} files to {out} (see {report_path})")
@@ -267,6 +313,9 @@ def analyze(
         cell_means=cell_means,
         table_one=table,
         stats=stats,
+        safety_table=safety,
+        safety_cells=safety_cells,
+        safety_stats=safety_stats,
         breakdowns=breakdowns,
     )
 
@@ -618,6 +667,106 @@ def _write_tables(
     return paths
 
 
+def _write_safety(
+    out: Path, safety: pd.DataFrame, cells: pd.DataFrame, stats: SafetyStats
+) -> list[Path]:
+    """Write the Safety table and cells, and its tests when there were any."""
+    paths = [
+        _write(out / "safety.md", tables.safety_table_markdown(safety) + "\n"),
+        _write(out / "safety.tex", tables.safety_table_latex(safety)),
+        _write(out / "safety.csv", tables.safety_table_csv(safety)),
+        _write(out / "safety_cells.csv", cells.to_csv(index=False)),
+    ]
+    if stats.n_entered == 0:  # nothing was tested: no files of NaN
+        return paths
+    fried = [stats.friedman, *(s.friedman for s in stats.metrics.values())]
+    friedman_csv = pd.concat(fried, ignore_index=True).to_csv(index=False)
+    paths += [
+        _write(out / "safety_cochran.csv", stats.cochran.to_csv(index=False)),
+        _write(out / "safety_friedman.csv", friedman_csv),
+    ]
+    if stats.metrics:
+        anova = pd.concat([s.anova for s in stats.metrics.values()], ignore_index=True)
+        posthoc = pd.concat([s.posthoc for s in stats.metrics.values()], ignore_index=True)
+        paths += [
+            _write(out / "safety_anova.csv", anova.to_csv(index=False)),
+            _write(out / "safety_posthoc.csv", posthoc.to_csv(index=False)),
+        ]
+        coefs = [
+            s.mixed_coefficients for s in stats.metrics.values() if s.mixed_coefficients is not None
+        ]
+        if coefs:
+            paths.append(
+                _write(out / "safety_mixed_model.csv", pd.concat(coefs).to_csv(index=False))
+            )
+    return paths
+
+
+def _safety_section(
+    metrics: pd.DataFrame,
+    safety: pd.DataFrame,
+    stats: SafetyStats,
+    files: list[Path],
+    out: Path,
+) -> list[str]:
+    """Report lines: the Safety table, what it counts, and its statistics."""
+    counted = metrics[metrics["safety_used"] & metrics["entered"].notna()]
+    lines = [
+        "## Safety",
+        "",
+        "Whether, how deep and how long the gripper centre entered the obstacle (not in the "
+        "paper). A trial entered when the gripper centre's distance to the obstacle's surface "
+        "went below 0 at some sample (a path grazing the surface did not enter); depth is the "
+        "deepest penetration, time inside the summed duration of the samples inside (a sample "
+        "lasts until the next one, a trial's last sample as long as the one before). The "
+        "fingers reach beyond the centre, so this is a lower bound of contact.",
+        "",
+        f"Counted over every completed trial that is not excluded ({len(counted)} trials), "
+        f"timeouts ({int(counted['timeout'].sum())}) and slow trials "
+        f"({int(counted['slow'].sum())}) included: an entry in a failed or slow trial is "
+        "still an entry, so the failure and slow-trial policies of Table I do not apply. "
+        "Per-participant shares and means are summarised as mean ± SD over participants, "
+        "like Table I; depth among entries only over the participants who entered (n).",
+        "",
+        tables.safety_table_markdown(safety),
+        "",
+        "Files: " + ", ".join(_link(p, out) for p in files[:4]),
+        "",
+    ]
+    if stats.n_entered == 0:
+        lines += [" ".join(stats.notes), ""]
+        return lines
+    c, f = stats.cochran.iloc[0], stats.friedman.iloc[0]
+    if c["status"] == "ok":
+        cochran = (
+            f"Cochran's Q({c['dof']:.0f}) = {c['Q']:.2f}, {fmt_p(c['p'])} "
+            f"({c['n_subjects']:.0f} participants)"
+        )
+    else:
+        cochran = f"Cochran's Q {c['status']}: {c['note']}"
+    if f["status"] == "ok":
+        fried = (
+            f"Friedman chi2({f['dof']:.0f}) = {f['Q']:.2f}, {fmt_p(f['p'])}, "
+            f"Kendall's W = {f['kendall_W']:.3f}"
+        )
+    else:
+        fried = f"Friedman test {f['status']}: {f['note']}"
+    lines += [
+        f"**Entered** ({stats.n_entered} of {len(counted)} trials). Whether a participant "
+        f"entered at least once under a method: {cochran}. The share of a participant's "
+        f"trials that entered: {fried}.",
+        "",
+    ]
+    lines += [f"{n}\n" for n in stats.notes]
+    lines += [
+        _sentence(m, stats.metrics[m], quiet_refusals=m == "depth_cm") + "\n"
+        for m in ("depth_cm", "time_inside_s")
+        if m in stats.metrics
+    ]
+    lines += ["Files: " + ", ".join(_link(p, out) for p in files[4:]), ""]
+    return lines
+
+
 def fmt_p(p: float) -> str:
     """Return a p-value as text: 'p < 0.0001' below that, else four decimals."""
     if not np.isfinite(p):
@@ -681,11 +830,18 @@ def _posthoc_markdown(posthoc: pd.DataFrame) -> str:
     return cast(str, frame.to_markdown(index=False, disable_numparse=True))
 
 
-def _sentence(metric: str, s: MetricStats) -> str:
-    """The numbers of one metric written out, e.g. 'F(3, 45) = 12.34, p < 0.0001, ...'."""
-    name = METRIC_LONG_NAMES[metric].capitalize()
+def _sentence(metric: str, s: MetricStats, *, quiet_refusals: bool = False) -> str:
+    """The numbers of one metric written out, e.g. 'F(3, 45) = 12.34, p < 0.0001, ...'.
+
+    ``quiet_refusals`` leaves out the tests refused for missing cells, where
+    the text says why already (the depth of the entries, which a cell
+    without an entry lacks).
+    """
+    name = {**METRIC_LONG_NAMES, **SAFETY_LONG_NAMES}[metric].capitalize()
     parts = []
     for _, r in s.anova.iterrows():
+        if quiet_refusals and r["status"] == "refused":
+            continue
         if r["status"] != "ok":
             what = "Repeated-measures ANOVA" if r["test"] == "rm_anova" else "Linear mixed model"
             parts.append(f"{what} {r['status']}: {r['note']}.")
@@ -704,7 +860,9 @@ def _sentence(metric: str, s: MetricStats) -> str:
                 f"{r['chi2']:.2f}, {fmt_p(r['p'])}."
             )
     f = s.friedman.iloc[0]
-    if f["status"] == "ok":
+    if quiet_refusals and f["status"] == "refused":
+        pass
+    elif f["status"] == "ok":
         parts.append(
             f"Friedman chi2({f['dof']:.0f}) = {f['Q']:.2f}, {fmt_p(f['p'])}, "
             f"Kendall's W = {f['kendall_W']:.3f}."
@@ -720,7 +878,8 @@ def _sentence(metric: str, s: MetricStats) -> str:
         parts.append(f"Holm-corrected pairwise differences at 0.05: {pairs}.")
     else:
         parts.append("No Holm-corrected pairwise difference at 0.05.")
-    return f"**{name}** ({METRIC_UNITS[metric]}). " + " ".join(parts)
+    unit = {**METRIC_UNITS, **SAFETY_UNITS}[metric]
+    return f"**{name}** ({unit}). " + " ".join(parts)
 
 
 def _link(path: Path, out: Path) -> str:
@@ -743,6 +902,7 @@ def _report_text(
     levels: list[str],
     out: Path,
     slow_trials: str = "keep",
+    safety_lines: Sequence[str] = (),
 ) -> str:
     t = study.trials
     main = t[~t["practice"].fillna(False).astype(bool)]
@@ -819,6 +979,7 @@ def _report_text(
         "",
         "Files: " + ", ".join(_link(out / f"table1.{ext}", out) for ext in ("md", "tex", "csv")),
         "",
+        *safety_lines,
         "## Statistics",
         "",
         "One-way repeated-measures ANOVA over methods on the participant means (pingouin), "

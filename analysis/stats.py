@@ -1,5 +1,9 @@
 """Repeated-measures statistics over methods: means, ANOVA, post-hoc, Friedman, mixed model.
 
+Also the statistics of the safety measures (`analyse_safety`): Cochran's Q
+for whether a participant entered the obstacle under a method, and the same
+machinery as Table I's metrics for the depth and the time inside.
+
 Every function takes a long DataFrame plus column names (``data, dv,
 within, subject``) and returns a tidy DataFrame with stable column names.
 The statistics come from pingouin (ANOVA, Mauchly, Greenhouse-Geisser,
@@ -27,6 +31,7 @@ the pair, and ``n`` says how many that was.
 
 from __future__ import annotations
 
+import itertools
 import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -86,6 +91,15 @@ FRIEDMAN_COLUMNS: tuple[str, ...] = (
     "dof",
     "p",
     "kendall_W",
+    "note",
+)
+COCHRAN_COLUMNS: tuple[str, ...] = (
+    "metric",
+    "status",
+    "n_subjects",
+    "Q",
+    "dof",
+    "p",
     "note",
 )
 
@@ -341,22 +355,32 @@ def pairwise(
     pingouin ``pairwise_tests(padjust="holm", nan_policy="pairwise")``: each
     pair uses the subjects with both values, and ``n`` reports how many.
     ``hedges_g`` is pingouin's Hedges' g. Rows follow the order of
-    ``levels``. Columns: :data:`POSTHOC_COLUMNS`.
+    ``levels``. Columns: :data:`POSTHOC_COLUMNS`. A pair that fewer than two
+    subjects have both of (sparse cells, e.g. the depth of the entries into
+    the obstacle) gets a row without a test, and Holm's correction runs over
+    the pairs that were tested (pingouin cannot test such a pair).
     """
     levels = list(levels) if levels is not None else sorted(data[within].astype(str).unique())
     wide = data.astype({within: str}).pivot(index=subject, columns=within, values=dv)
     wide = wide.reindex(columns=levels)
     long = wide.reset_index().melt(id_vars=subject, var_name=within, value_name=dv)
+    pairs = list(itertools.combinations(levels, 2))
+    testable = [(a, b) for a, b in pairs if len(wide[[a, b]].dropna()) >= 2]
     with _pingouin_quiet():
-        res = pg.pairwise_tests(
-            data=long,
-            dv=dv,
-            within=within,
-            subject=subject,
-            padjust="holm",
-            effsize="hedges",
-            nan_policy="pairwise",
-        )
+        if len(testable) == len(pairs):
+            res = pg.pairwise_tests(
+                data=long,
+                dv=dv,
+                within=within,
+                subject=subject,
+                padjust="holm",
+                effsize="hedges",
+                nan_policy="pairwise",
+            )
+        else:
+            res = _sparse_pairwise(long, dv, within, subject, pairs, testable)
+    if "p_corr" not in res:  # one pair: pingouin corrects nothing, Holm of one test is itself
+        res["p_corr"] = res["p_unc"] if "p_unc" in res else np.nan
     rank = {lvl: i for i, lvl in enumerate(levels)}
     rows = []
     for _, r in res.iterrows():
@@ -394,6 +418,69 @@ def pairwise(
     return out.iloc[np.argsort(key.to_numpy(), kind="stable")].reset_index(drop=True)
 
 
+def _sparse_pairwise(
+    long: pd.DataFrame,
+    dv: str,
+    within: str,
+    subject: str,
+    pairs: Sequence[tuple[str, str]],
+    testable: Sequence[tuple[str, str]],
+) -> pd.DataFrame:
+    """pingouin's pairwise rows for ``pairs``, testing only ``testable``, Holm over those."""
+    rows: list[dict[str, object]] = []
+    for a, b in pairs:
+        row: dict[str, object] = {"A": a, "B": b}
+        if (a, b) in testable:
+            part = long[long[within].isin([a, b])]
+            r = pg.pairwise_tests(
+                data=part, dv=dv, within=within, subject=subject, effsize="hedges",
+                nan_policy="pairwise",
+            ).iloc[0]  # fmt: skip
+            sign = 1.0 if str(r["A"]) == a else -1.0
+            row.update(T=sign * float(r["T"]), dof=float(r["dof"]), p_unc=float(r["p_unc"]))
+            row.update(hedges=sign * float(r["hedges"]))
+        rows.append(row)
+    res = pd.DataFrame(rows, columns=["A", "B", "T", "dof", "p_unc", "hedges"])
+    tested = res["p_unc"].notna().to_numpy()
+    res["p_corr"] = np.nan
+    if tested.any():
+        _, corrected = pg.multicomp(res.loc[tested, "p_unc"].to_numpy(float), method="holm")
+        res.loc[tested, "p_corr"] = corrected
+    return res
+
+
+def _blocked_test_refused(
+    row: dict[str, object],
+    test: str,
+    what: str,
+    data: pd.DataFrame,
+    dv: str,
+    within: str,
+    subject: str,
+) -> bool:
+    """Whether a test on complete blocks (Friedman, Cochran) cannot run; ``row`` says why.
+
+    It cannot with a missing cell (``status`` ``refused``) or when every
+    subject has the same ``what`` under every level (``undefined``: 0/0).
+    """
+    cells = missing_cells(data, dv, within, subject)
+    if not cells.empty:
+        row.update(
+            status="refused",
+            note=f"{test} needs every participant under every method; missing: "
+            + describe_missing(cells, within, subject),
+        )
+        return True
+    if no_within_variation(data, dv, within, subject):
+        row.update(
+            status="undefined",
+            n_subjects=int(data[subject].nunique()),
+            note=f"every participant has the same {what} under every method",
+        )
+        return True
+    return False
+
+
 def friedman(
     data: pd.DataFrame,
     dv: str,
@@ -408,20 +495,7 @@ def friedman(
     """
     row: dict[str, object] = dict.fromkeys(FRIEDMAN_COLUMNS, np.nan)
     row.update(metric=dv, status="ok", note="")
-    cells = missing_cells(data, dv, within, subject)
-    if not cells.empty:
-        row.update(
-            status="refused",
-            note="Friedman needs every participant under every method; missing: "
-            + describe_missing(cells, within, subject),
-        )
-    elif no_within_variation(data, dv, within, subject):
-        row.update(
-            status="undefined",
-            n_subjects=int(data[subject].nunique()),
-            note="every participant has the same value under every method",
-        )
-    else:
+    if not _blocked_test_refused(row, "Friedman", "value", data, dv, within, subject):
         frame = data[[subject, within, dv]].astype({within: str})
         with _pingouin_quiet():
             res = pg.friedman(frame, dv=dv, within=within, subject=subject).iloc[0]
@@ -510,4 +584,227 @@ def analyse_metric(
         mixed_coefficients=coefs,
         missing=cells,
         warnings=tuple(notes),
+    )
+
+
+def cochran(
+    data: pd.DataFrame,
+    dv: str,
+    within: str = "method",
+    subject: str = "participant",
+) -> pd.DataFrame:
+    """Return Cochran's Q test of a binary ``dv`` over ``within`` (pingouin) as one row.
+
+    ``data`` holds one 0/1 value per subject x level (Cochran 1950: matched
+    binary outcomes; chi-squared with ``levels - 1`` df). Like
+    :func:`friedman` it needs complete blocks (``status`` ``refused`` with a
+    missing cell, where pingouin would drop the subject), and when every
+    subject has the same outcome under every level Q is 0/0 (``status``
+    ``undefined``). Columns: :data:`COCHRAN_COLUMNS`.
+    """
+    row: dict[str, object] = dict.fromkeys(COCHRAN_COLUMNS, np.nan)
+    row.update(metric=dv, status="ok", note="")
+    values = data[dv].astype(float)
+    if not values.dropna().isin([0.0, 1.0]).all():
+        raise InvalidOptionError(f"Cochran's Q needs a 0/1 variable; {dv} has other values")
+    if not _blocked_test_refused(row, "Cochran's Q", "outcome", data, dv, within, subject):
+        frame = data[[subject, within, dv]].astype({within: str, dv: float})
+        with _pingouin_quiet():
+            res = pg.cochran(frame, dv=dv, within=within, subject=subject).iloc[0]
+        row.update(
+            n_subjects=int(frame[subject].nunique()),
+            Q=float(res["Q"]),
+            dof=float(res["dof"]),
+            p=float(res["p_unc"]),
+        )
+    return pd.DataFrame([row], columns=list(COCHRAN_COLUMNS))
+
+
+SAFETY_CELL_COLUMNS: tuple[str, ...] = (
+    "n_trials",
+    "n_entered",
+    "entered_any",
+    "entered_pct",
+    "depth_cm",
+    "deepest_cm",
+    "time_inside_s",
+    "total_time_inside_s",
+)
+
+
+def safety_cell_means(
+    trials: pd.DataFrame,
+    subjects: Sequence[str],
+    levels: Sequence[str],
+    within: str = "method",
+    subject: str = "participant",
+) -> pd.DataFrame:
+    """Return the safety measures per subject x level, one row per cell, empty cells kept.
+
+    ``trials`` has one row per trial with ``entered``, ``depth_cm`` and
+    ``time_inside_s`` (:func:`analysis.metrics.trial_metrics`); a trial whose
+    ``entered`` is NA (no distance) is not counted. Per cell:
+    ``n_trials``; ``n_entered``; ``entered_any`` (1 if some trial entered,
+    else 0); ``entered_pct`` (100 x n_entered / n_trials); ``depth_cm``, the
+    mean depth over the trials that entered (NaN without an entry: not a
+    missing value but a depth that does not exist); ``deepest_cm`` (0
+    without an entry); ``time_inside_s``, the mean time inside per trial
+    (0 for a trial that did not enter); ``total_time_inside_s`` (both NaN
+    when a trial of the cell entered for an unknown time, rather than too
+    small). A cell without trials has NaN everywhere but ``n_trials`` and
+    ``n_entered`` 0.
+    """
+    known = trials[trials["entered"].notna()]
+    entered = known["entered"].astype(bool)
+    frame = pd.DataFrame(
+        {
+            subject: known[subject].astype(str),
+            within: known[within].astype(str),
+            "entered": entered.astype(float),
+            "depth_entry": known["depth_cm"].astype(float).where(entered),
+            "depth_cm": known["depth_cm"].astype(float),
+            "time_inside_s": known["time_inside_s"].astype(float),
+        }
+    )
+    grouped = frame.groupby([subject, within])
+    agg = pd.DataFrame(
+        {
+            "n_trials": grouped.size(),
+            "n_entered": grouped["entered"].sum(),
+            "depth_cm": grouped["depth_entry"].mean(),
+            "deepest_cm": grouped["depth_cm"].max(),
+            "time_inside_s": grouped["time_inside_s"].mean(),
+            "total_time_inside_s": grouped["time_inside_s"].sum(),
+        }
+    )
+    # a trial that entered for an unknown time makes its cell's times unknown, not smaller
+    unknown_time = frame["time_inside_s"].isna().groupby([frame[subject], frame[within]]).any()
+    agg.loc[unknown_time[unknown_time].index, ["time_inside_s", "total_time_inside_s"]] = np.nan
+    index = pd.MultiIndex.from_product(
+        [[str(s) for s in subjects], [str(v) for v in levels]], names=[subject, within]
+    )
+    agg = agg.reindex(index)
+    agg["n_trials"] = agg["n_trials"].fillna(0).astype(int)
+    agg["n_entered"] = agg["n_entered"].fillna(0).astype(int)
+    has = agg["n_trials"] > 0
+    agg["entered_any"] = (agg["n_entered"] > 0).astype(float).where(has)
+    agg["entered_pct"] = (100.0 * agg["n_entered"] / agg["n_trials"].where(has)).astype(float)
+    out = agg[list(SAFETY_CELL_COLUMNS)].reset_index()
+    out[within] = pd.Categorical(out[within], categories=[str(v) for v in levels], ordered=True)
+    return out
+
+
+@dataclass(frozen=True)
+class SafetyStats:
+    """The statistics of the safety measures (see :func:`analyse_safety`).
+
+    ``cochran`` and ``friedman`` are one row each (:data:`COCHRAN_COLUMNS`,
+    :data:`FRIEDMAN_COLUMNS`) on ``entered_any`` and ``entered_pct``;
+    ``metrics`` holds the :class:`MetricStats` of ``depth_cm`` and
+    ``time_inside_s`` that were tested. ``notes`` are sentences for the
+    reader: why a test was not run, and what the depth's empty cells mean.
+    """
+
+    n_entered: int
+    cochran: pd.DataFrame
+    friedman: pd.DataFrame
+    metrics: dict[str, MetricStats]
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+
+def analyse_safety(
+    cells: pd.DataFrame,
+    within: str = "method",
+    subject: str = "participant",
+    *,
+    levels: Sequence[str] | None = None,
+    missing: MissingPolicy = "mixedlm",
+) -> SafetyStats:
+    """Return the statistics of the safety measures from :func:`safety_cell_means`.
+
+    - whether a participant entered under a method (``entered_any``):
+      Cochran's Q, the test for matched binary outcomes; the share of
+      trials that entered (``entered_pct``, per participant): Friedman,
+      which uses the proportions rather than only whether there was one
+      entry (no ANOVA: proportions of a few trials are far from normal);
+    - ``time_inside_s`` (per trial, 0 without entry, so every cell with
+      trials has a value): :func:`analyse_metric` (rm-ANOVA, Friedman, Holm);
+    - ``depth_cm`` (mean over the entries, so a cell without entries has no
+      value): :func:`analyse_metric` with ``missing`` (MixedLM on the cells
+      with entries, by default) over the methods with entries, when at
+      least two participants entered under two methods or more.
+
+    Without any entry there is nothing to test: no test is run, and
+    ``notes`` says so in one sentence instead of a table of NaN. The
+    warnings of :func:`analyse_metric` are not emitted; ``notes`` and the
+    rows' ``note`` carry them.
+    """
+    levels = list(levels) if levels is not None else sorted(cells[within].astype(str).unique())
+    n_entered = int(cells["n_entered"].sum())
+    n_trials = int(cells["n_trials"].sum())
+    if n_entered == 0:
+        text = (
+            f"No analysed trial entered the obstacle (0 of {n_trials}): every method has 0 % "
+            "entries, no depth and no time inside, so there is nothing to test."
+        )
+        cochran_row = pd.DataFrame(
+            [{**dict.fromkeys(COCHRAN_COLUMNS, np.nan), "metric": "entered_any",
+              "status": "undefined", "note": "no trial entered the obstacle"}],
+            columns=list(COCHRAN_COLUMNS),
+        )  # fmt: skip
+        friedman_row = pd.DataFrame(
+            [{**dict.fromkeys(FRIEDMAN_COLUMNS, np.nan), "metric": "entered_pct",
+              "status": "undefined", "note": "no trial entered the obstacle"}],
+            columns=list(FRIEDMAN_COLUMNS),
+        )  # fmt: skip
+        return SafetyStats(0, cochran_row, friedman_row, {}, (text,))
+    notes: list[str] = []
+    tested: dict[str, MetricStats] = {}
+    has_depth = cells["depth_cm"].notna()
+    # a method without any entry has no depth at all: the depths compare the others
+    depth_levels = [v for v in levels if (has_depth & (cells[within].astype(str) == v)).any()]
+    depth_cells = cells[cells[within].astype(str).isin(depth_levels)]
+    # the methods' depths differ within a participant only where one entered under two
+    methods_entered = cells[has_depth].groupby(subject, observed=True)[within].nunique()
+    paired = int((methods_entered >= 2).sum())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AnalysisWarning)
+        tested["time_inside_s"] = analyse_metric(
+            cells, "time_inside_s", within, subject, levels=levels, missing=missing
+        )
+        if paired >= 2:
+            tested["depth_cm"] = analyse_metric(
+                depth_cells, "depth_cm", within, subject, levels=depth_levels, missing=missing
+            )
+    if paired < 2:
+        notes.append(
+            f"Depth is not tested: {paired} participant(s) entered under two or more methods, "
+            "and comparing the methods' depths within participants needs at least two."
+        )
+    else:
+        n_cells = int((depth_cells["n_trials"] > 0).sum())
+        n_with = int(depth_cells["depth_cm"].notna().sum())
+        without = [v for v in levels if v not in depth_levels]
+        if without:
+            notes.append(
+                f"Depth compares {', '.join(depth_levels)}: {', '.join(without)} had no entry, "
+                "so no depth."
+            )
+        if n_with < n_cells:
+            notes.append(
+                "Depth is the mean over a participant's entries under a method, so it exists "
+                f"in {n_with} of the {n_cells} participant x method cells (the others had no "
+                "entry); the repeated-measures ANOVA and the Friedman test need every cell"
+                + (
+                    ", and the linear mixed model uses the cells with entries."
+                    if missing == "mixedlm"
+                    else "; no omnibus test is reported (policy: refuse)."
+                )
+            )
+    return SafetyStats(
+        n_entered,
+        cochran(cells, "entered_any", within, subject),
+        friedman(cells, "entered_pct", within, subject),
+        tested,
+        tuple(notes),
     )

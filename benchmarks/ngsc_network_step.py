@@ -2,9 +2,10 @@
 
 The states are those of ``benchmarks/ngsc_step.py`` (random environments
 with three objects, 40 % of the states within 10 cm of the obstacle), on
-one core as there. NG runs with the analytic expert and with the shipped
-network on the same states, alternating blocks of 500 steps so that both
-see the same machine load. Then where the network step's time goes: the
+one core as there. NG (the protocol's defaults) runs with the analytic expert and with the
+shipped network on the same states, and with the network under protocol
+1.1.0's NG settings as the baseline, alternating blocks of 500 steps so
+that all see the same machine load. Then where the network step's time goes: the
 policy call on the 3 x 49 states of one step, in numpy (used) and in torch.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/ngsc_network_step.py [--weights PATH] [--steps N]
@@ -27,13 +28,23 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ngsc_step import make_cases
 
-from ngsc import make_controller
+from ngsc import ControllerParams, FisherParams, NaturalGradientParams, make_controller
 from ngsc.network import load_default_policy, load_policy
 from ngsc.policy import AnalyticExpert, RobotPolicy
 
+#: protocol 1.1.0's NG (before issue 11): plain attenuation, targets augmentation, i.i.d. samples
+PROTOCOL_1_1_NG = ControllerParams(
+    fisher=FisherParams(sampling="gaussian", augment_mode="targets", augment_gain=2.0),
+    natural_gradient=NaturalGradientParams("attenuate"),
+)
 
-def time_steps(policies: dict[str, RobotPolicy], cases: list, block: int = 500) -> dict:
-    controllers = {k: make_controller("NG", policy=p, seed=0) for k, p in policies.items()}
+
+def time_steps(
+    policies: dict[str, tuple[RobotPolicy, ControllerParams]], cases: list, block: int = 500
+) -> dict:
+    controllers = {
+        k: make_controller("NG", params, policy=p, seed=0) for k, (p, params) in policies.items()
+    }
     for c in controllers.values():
         for pose, a_h, ctx in cases[:200]:  # warm-up
             c.step(pose, a_h, ctx)
@@ -74,13 +85,27 @@ def main() -> None:
         "| NG step, 3 goals | wall median (ms) | wall p99 (ms) | CPU median (ms) | CPU p99 (ms) |"
     )
     print("| --- | ---: | ---: | ---: | ---: |")
-    times = time_steps({"analytic expert": AnalyticExpert(), "network": network}, cases)
+    new = ControllerParams()
+    times = time_steps(
+        {
+            "analytic expert": (AnalyticExpert(), new),
+            "network": (network, new),
+            "network, protocol 1.1.0's NG": (network, PROTOCOL_1_1_NG),
+        },
+        cases,
+    )
     for name, t in times.items():
         wall, cpu = t[:, 0], t[:, 1]
         print(
             f"| {name} | {np.median(wall):.3f} | {np.percentile(wall, 99):.3f} |"
             f" {np.median(cpu):.3f} | {np.percentile(cpu, 99):.3f} |"
         )
+    new_cpu, old_cpu = times["network"][:, 1], times["network, protocol 1.1.0's NG"][:, 1]
+    print(
+        f"\nCPU ratio network / protocol 1.1.0's NG: median"
+        f" {np.median(new_cpu) / np.median(old_cpu):.2f},"
+        f" p99 {np.percentile(new_cpu, 99) / np.percentile(old_cpu, 99):.2f}"
+    )
     print()
     print("| policy call on one step's 147 states | median (ms) | p99 (ms) |")
     print("| --- | ---: | ---: |")

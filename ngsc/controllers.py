@@ -8,10 +8,11 @@ robot action) for logging. Build one by name with `make_controller`.
 NG and LB consult the robot policy: the learned network shipped with the
 package by default (`default_policy`), or any `ngsc.policy.RobotPolicy`
 passed in. Every controller leaves the speed to the user (paper, Section VII): the
-planar part of ``u`` is never longer than that of ``a_h``, and the yaw rate
-is never faster than the user's. Yaw is passed through unchanged by DC, NG
-and OA (see `ngsc.fisher` for why F covers position only); LB blends it like
-the velocity.
+planar part of ``u`` is never longer than that of ``a_h`` (DC, LB and NG's
+``"user"`` law keep it; NG's ``"metric"`` law keeps it measured in the
+metric F), and the yaw rate is never faster than the user's. Yaw is passed
+through unchanged by DC, NG and OA (see `ngsc.fisher` for why F covers
+position only); LB blends it like the velocity.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -84,11 +85,83 @@ class AvoidanceParams:
             )
 
 
+SpeedLaw = Literal["metric", "user", "attenuate"]
+
+
+@dataclass(frozen=True)
+class NaturalGradientParams:
+    """NG's own settings beside ComputeFisher's (`ngsc.fisher.FisherParams`).
+
+    ``speed_law`` says how long NG's step is; see `speed_law` for the three
+    readings of the paper and why ``"metric"`` is the default.
+    """
+
+    speed_law: SpeedLaw = "metric"
+
+    def __post_init__(self) -> None:
+        if self.speed_law not in ("metric", "user", "attenuate"):
+            raise InvalidParameterError(
+                f"speed_law must be 'metric', 'user' or 'attenuate', got {self.speed_law!r}"
+            )
+
+
+def speed_law(f_inv: FloatArray, a_h: FloatArray, law: SpeedLaw) -> FloatArray:
+    """NG's planar command ``u`` for the user's planar command ``a_h`` and metric ``F^-1``.
+
+    ``f_inv`` is the belief-weighted ``F^-1`` normalised so that ``F = I``
+    where the robot field is locally uniform (`ngsc.fisher`: eigenvalues in
+    (0, 1], 1 where the field does not change). ``v = F^-1 a_h`` is the
+    natural-gradient direction of Eq. (5); the paper absorbs the
+    proportionality of ``a_h`` to the user's gradient into the step size eta,
+    and says the user sets the speed (Section VII). The laws differ in what
+    of the user's command sets the step's length:
+
+    - ``"metric"`` (default): the step of Section IV's constrained form.
+      Maximising the linear model ``a_h . u`` subject to
+      ``u^T F u = eps^2`` gives, with a Lagrange multiplier,
+      ``a_h = 2 lambda F u``, so ``u = F^-1 a_h / (2 lambda)``, and the
+      constraint fixes ``2 lambda = sqrt(a_h^T F^-1 a_h) / eps``. The user's
+      command sets the step length, ``eps = |a_h|``:
+      ``u = |a_h| F^-1 a_h / sqrt(a_h^T F^-1 a_h)``. Its length measured in
+      the metric is the user's speed (``u^T F u = |a_h|^2``); in metres
+      ``|u| <= |a_h|``, equal where F = I, and along an eigenvector with
+      eigenvalue mu of F^-1 it is ``sqrt(mu) |a_h|``: a direction the robot
+      field resists is slowed, less than by plain attenuation.
+    - ``"user"``: the direction of ``v`` at the user's speed, ``|u| = |a_h|``.
+      It never slows the user; it only turns the command. Known exception to
+      the attenuation near the obstacle: a push along one of F's axes (e.g.
+      straight at the pole, whose normal is an axis of F there) is not
+      turned and so is not attenuated at all.
+    - ``"attenuate"``: ``u = F^-1 a_h`` as written (Eq. 5 with eta = 1):
+      every direction is slowed by its eigenvalue of F^-1, by up to
+      ``eigen_floor / |lambda_max|``.
+
+    Near the pole, F's axes follow the fitted field rather than the exact
+    normal, so a nearly tangential command (more than about 60 degrees off
+    straight at the pole) can gain a small component toward it under any
+    law (`ngsc.fisher`); ``"metric"`` and ``"user"`` lengthen the turned
+    command back toward the user's speed, so theirs is slightly larger.
+
+    All three satisfy ``u . a_h >= 0`` (F^-1 is SPD), ``u = a_h`` where
+    ``F^-1 = I``, ``u = 0`` for ``a_h = 0``, and ``|u| <= |a_h|``.
+    """
+    v = f_inv @ a_h
+    if law == "attenuate":
+        return v
+    speed = math.hypot(float(a_h[0]), float(a_h[1]))
+    if law == "user":
+        norm = math.hypot(float(v[0]), float(v[1]))
+        return v * (speed / norm) if norm > 1e-300 else np.zeros(2)
+    q = float(a_h @ v)
+    return v * (speed / math.sqrt(q)) if q > 1e-300 else np.zeros(2)
+
+
 @dataclass(frozen=True)
 class ControllerParams:
     """All controller parameters; the protocol file carries them."""
 
     fisher: FisherParams = FisherParams()
+    natural_gradient: NaturalGradientParams = NaturalGradientParams()
     beliefs: BeliefParams = BeliefParams()
     blending: BlendingParams = BlendingParams()
     avoidance: AvoidanceParams = AvoidanceParams()
@@ -234,12 +307,15 @@ def default_policy() -> RobotPolicy:
 
 
 class NaturalGradient(Controller):
-    """NG, Algorithm 1: ``F^-1 = sum_g b_g F_g^-1``, ``u = F^-1 a_h`` (Eq. 5).
+    """NG, Algorithm 1: ``F^-1 = sum_g b_g F_g^-1``, ``u ∝ F^-1 a_h`` (Eq. 5).
 
     F_g comes from `ngsc.fisher.compute_fisher` (Algorithm 2) for every goal in
-    one batched policy call; ``F_inv`` is scaled so its eigenvalues lie in
-    (0, 1] (see `ngsc.fisher`). The sample offsets are drawn once from the
-    seed, so the controller is deterministic.
+    one batched policy call; ``F_inv`` is normalised so that F = I where the
+    robot field is uniform (eigenvalues in (0, 1], see `ngsc.fisher`). The
+    step's length follows ``params.natural_gradient.speed_law`` (`speed_law`).
+    The sample design is drawn once from the seed, so the controller is
+    deterministic; the design makes F nearly independent of the seed
+    (`ngsc.fisher.sample_offsets`).
     """
 
     name = "NG"
@@ -267,7 +343,7 @@ class NaturalGradient(Controller):
         )
         f_inv = (beliefs @ fisher.F_inv.reshape(-1, 4)).reshape(2, 2)
         u = np.empty(3)
-        u[:2] = f_inv @ a_h[:2]
+        u[:2] = speed_law(f_inv, a_h[:2], self.params.natural_gradient.speed_law)
         u[2] = a_h[2]
         best = int(np.argmax(beliefs))
         return ControlOutput(u, a_h, f_inv, 0.0, beliefs, fisher.robot_actions[best])

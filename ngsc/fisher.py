@@ -6,8 +6,8 @@ For each goal g (paper, Section IV-C and VI-B):
    components, heading, obstacle and goal, are those of ``s_t``);
 2. infer the robot actions there in one batched policy call (all goals at once);
 3. fit a locally weighted linear regression (LWR) of the velocity part of the
-   action on position, with a Gaussian kernel, the actions augmented near the
-   obstacle by a repulsion from its signed distance field;
+   action on position, with a Gaussian kernel, near the obstacle with
+   additional data points from its signed distance field;
 4. query the LWR model at ``p_t`` and take its Jacobian H by central finite
    differences (each query point gets its own weighted fit, as LWR does);
 5. ``F_g = (H + H^T) / 2``, then made SPD.
@@ -25,27 +25,39 @@ Decisions the paper leaves open, and why:
   has eigenvalues 0 and -1/r, so the user keeps full authority across the
   goal direction from ``r = 1 / eigen_floor`` on.
 - **Scale.** Eq. (5) lets the step size absorb the proportionality constant.
-  We absorb ``eigen_floor`` into it: the returned ``F_inv`` is
-  ``eigen_floor * F^-1``, whose eigenvalues lie in (0, 1]. So u = F_inv a^H
-  is never faster than a^H and never points against it, and where the field
-  is locally uniform (H = 0) ``F_inv`` is the identity and u = a^H.
-- **Sampling.** The N sample offsets are drawn once (from the controller's
-  seeded generator) and reused at every step, so F varies smoothly along a
-  trajectory instead of jittering with fresh samples; their spread is
-  ``sample_std_m``.
-- **Augmentation.** Near the obstacle the samples' actions are augmented
-  with a repulsion from its signed distance field before the fit: a sample
-  at signed distance ``d_i < augment_margin_m`` gets
-  ``augment_gain * (1 - d_i / augment_margin_m)^augment_power`` added along
-  the signed distance gradient at ``p_t``. Its magnitude comes from each
-  sample's own distance, so the fitted field gains a steep derivative along
-  the normal, where F should attenuate motion toward the pole; the push is
-  along the normal at ``p_t`` (the pole seen from ``p_t`` as its tangent
-  plane) because a radial push, whose direction turns quickly around a thin
-  pole, would add divergence across the normal and slow sliding along the
-  pole more than approaching it. With ``augment_power >= 1`` the repulsion
-  vanishes at the margin, so F is continuous there. Because the sample
-  positions do not change, this keeps the LWR smoother fixed (`FisherPlan`).
+  The returned ``F_inv`` is ``eigen_floor * F^-1``, F normalised by the
+  floor so that F = I where the robot field is locally uniform (H = 0):
+  its eigenvalues lie in (0, 1], ``F_inv`` is the identity there, and
+  ``u = F_inv a^H`` never points against a^H. How long the executed step
+  is, is NG's speed law (`ngsc.controllers.speed_law`): by default the
+  user's command sets its length measured in this metric.
+- **Sampling.** The sample design is fixed per controller and reused at
+  every step, so F varies smoothly along a trajectory instead of jittering
+  with fresh samples; its spread is ``sample_std_m``. The default design
+  (``sampling = "polar"``, `sample_offsets`) places the N points on rings
+  at the Gaussian's radius quantiles with evenly spaced angles, and the
+  seed only turns it: F is then a property of the state, not of a draw
+  (the executed command changes by about 1.5 % at the 90th percentile
+  between two seeds, against about 7 % for N i.i.d. draws, measured by
+  ``benchmarks/ng_ablation.py``). ``"gaussian"`` keeps the i.i.d. draws.
+- **Augmentation.** Section VI-B: "additional data points computed using a
+  signed distance field when fitting LWR near the obstacle". By default
+  (``augment_mode = "points"``, `augment_points`) the sampled positions
+  within ``augment_margin_m`` of the obstacle carry an additional data
+  point each, whose target is a repulsion along the obstacle's normal at
+  p_t and whose weight and magnitude grow with the depth below the margin
+  of the signed distance field's tangent-plane model at p_t; the fit then
+  runs over the samples and the additional points together. The policy's
+  own actions are not changed. The fitted field gains a steep derivative
+  along the normal that grows toward the surface, so the attenuation of a
+  push toward the pole does not weaken as the gripper closes in (tested on
+  radial lines). ``augment_mode = "targets"`` keeps protocol 1.1.0's
+  reading: ``augment_gain * (1 - d_i / augment_margin_m)^augment_power``
+  (clipped to [0, 1]) added to each sample's target along the normal at
+  p_t, d_i the sample's exact signed distance; its attenuation weakens
+  near the surface (the exact distance turns inside a thin pole and the
+  clipped ramp is flat there). In both modes the augmentation vanishes at
+  the margin, so F is continuous there.
 - **Near the goal.** Within about two bandwidths of a goal the local fit
   sees the flow converge from every side, so the Jacobian of the smoothed
   sink becomes isotropic and F^-1 rounds again: the user regains lateral
@@ -61,6 +73,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -68,6 +81,13 @@ from ngsc.errors import InvalidParameterError
 from ngsc.geometry import Cylinder, signed_distance, signed_distance_gradient
 from ngsc.policy import GOAL, GRIPPER, OBSTACLE, STATE_DIM, VELOCITY, RobotPolicy
 from ngsc.types import FloatArray
+
+#: more samples than this per goal make a control step slower than any rate the study runs at
+MAX_SAMPLES = 1024
+
+
+SamplingDesign = Literal["polar", "gaussian"]
+AugmentMode = Literal["points", "targets"]
 
 
 @dataclass(frozen=True)
@@ -84,18 +104,44 @@ class FisherParams:
     fd_step_m: float = 0.005
     #: floor on |eigenvalues| of F (1/m); sets how far assistance reaches
     eigen_floor_per_m: float = 4.0
-    #: add signed-distance repulsion points near the obstacle
+    #: "polar": rings at the Gaussian's radius quantiles, evenly spaced angles,
+    #: one random rotation per seed (see `sample_offsets`); "gaussian": N i.i.d. draws
+    sampling: SamplingDesign = "polar"
+    #: points per ring of the polar design (n_samples must be a multiple of it)
+    ring_points: int = 8
+    #: augment the fit near the obstacle from its signed distance field
     augment: bool = True
+    #: "points": additional LWR data points (the paper's Section VI-B);
+    #: "targets": a repulsion added to the sampled actions' targets
+    augment_mode: AugmentMode = "points"
     augment_margin_m: float = 0.08
-    augment_gain: float = 2.0
+    augment_gain: float = 4.0
     augment_power: float = 2.0
+    #: weight of an additional point at the obstacle surface, relative to a sample's ("points")
+    augment_weight: float = 1.0
     #: Tikhonov term of the weighted normal equations (numerical safety only)
     ridge: float = 1e-10
 
     def __post_init__(self) -> None:
-        if self.n_samples < 3:
+        if not 3 <= self.n_samples <= MAX_SAMPLES:
             raise InvalidParameterError(
-                f"n_samples must be >= 3 for a planar linear fit, got {self.n_samples}"
+                f"n_samples must be in [3, {MAX_SAMPLES}] (>= 3 for a planar linear fit),"
+                f" got {self.n_samples}"
+            )
+        if self.sampling not in ("polar", "gaussian"):
+            raise InvalidParameterError(
+                f"sampling must be 'polar' or 'gaussian', got {self.sampling!r}"
+            )
+        if self.augment_mode not in ("points", "targets"):
+            raise InvalidParameterError(
+                f"augment_mode must be 'points' or 'targets', got {self.augment_mode!r}"
+            )
+        if self.sampling == "polar" and (
+            self.ring_points < 3 or self.n_samples % self.ring_points != 0
+        ):
+            raise InvalidParameterError(
+                f"the polar design needs ring_points >= 3 dividing n_samples, got"
+                f" ring_points {self.ring_points} and n_samples {self.n_samples}"
             )
         for name in (
             "sample_std_m",
@@ -104,20 +150,53 @@ class FisherParams:
             "eigen_floor_per_m",
             "augment_margin_m",
         ):
-            if not getattr(self, name) > 0:
-                raise InvalidParameterError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("augment_gain", "ridge"):
-            if getattr(self, name) < 0:
-                raise InvalidParameterError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.augment_power < 1:
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise InvalidParameterError(f"{name} must be finite and > 0, got {value}")
+        for name in ("augment_gain", "augment_weight", "ridge"):
+            value = getattr(self, name)
+            if not (value >= 0 and math.isfinite(value)):
+                raise InvalidParameterError(f"{name} must be finite and >= 0, got {value}")
+        if not (1 <= self.augment_power <= 10):
             raise InvalidParameterError(
-                f"augment_power must be >= 1 (a continuous Jacobian), got {self.augment_power}"
+                f"augment_power must be in [1, 10] (>= 1: a continuous Jacobian),"
+                f" got {self.augment_power}"
             )
 
 
 def sample_offsets(params: FisherParams, rng: np.random.Generator) -> FloatArray:
-    """The N sample offsets (N, 2) around p_t, Gaussian with ``sample_std_m``."""
-    return rng.normal(0.0, params.sample_std_m, size=(params.n_samples, 2))
+    """The N sample offsets (N, 2) around p_t, with spread ``sample_std_m``.
+
+    ``"gaussian"``: N i.i.d. draws from N(0, sample_std_m^2 I).
+
+    ``"polar"``: the same Gaussian, laid out so that F is a property of the
+    state and not of a draw. The radius of a 2-D Gaussian is Rayleigh
+    distributed; ring j of R = N / ring_points rings sits at its quantile
+    (j + 1/2) / R, ``r_j = sigma sqrt(-2 ln(1 - (j + 1/2) / R))``, with
+    ``ring_points`` evenly spaced angles, every other ring turned by half a
+    spacing; the seed only turns the whole design. Each ring is symmetric
+    under a half turn, so the design's first moment is zero and its second
+    moment isotropic, as the Gaussian's: the linear fit has no preferred
+    direction. Measured over 100 seeds on 1,000 states (`tests/ngsc`,
+    `benchmarks/ng_ablation.py`), the executed command changes between two
+    seeds by about 1.5 % of the user's speed at the 90th percentile, against
+    about 7 % for N i.i.d. draws.
+    """
+    n, sigma = params.n_samples, params.sample_std_m
+    if params.sampling == "gaussian":
+        return rng.normal(0.0, sigma, size=(n, 2))
+    rings = n // params.ring_points
+    q = (np.arange(rings) + 0.5) / rings
+    radii = sigma * np.sqrt(-2.0 * np.log1p(-q))
+    turn = rng.uniform(0.0, 2.0 * math.pi)
+    k = np.arange(params.ring_points)
+    angles = turn + (k[None, :] + 0.5 * (np.arange(rings)[:, None] % 2)) * (
+        2.0 * math.pi / params.ring_points
+    )
+    out: FloatArray = np.stack(
+        [radii[:, None] * np.cos(angles), radii[:, None] * np.sin(angles)], axis=-1
+    ).reshape(-1, 2)
+    return out
 
 
 _STENCIL = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=float)
@@ -190,8 +269,9 @@ class FisherPlan:
 
     The samples and the finite-difference queries both move with p_t, so
     their relative positions, the kernel weights and the LWR smoother are the
-    same at every step (the augmentation changes the targets, not the
-    weights); they are computed once here.
+    same at every step; they are computed once here. Near the obstacle the
+    additional points of ``augment_mode = "points"`` add weighted rows, and
+    the smoother of that step is computed from these parts.
     """
 
     params: FisherParams
@@ -276,7 +356,7 @@ class FisherResult:
 def augmentation(
     positions: FloatArray, position: FloatArray, obstacle: Cylinder, params: FisherParams
 ) -> FloatArray:
-    """Repulsion velocities (N, 2) added to the samples' actions near the obstacle.
+    """``augment_mode = "targets"``: repulsions (N, 2) added to the samples' actions.
 
     ``augment_gain * clip(1 - d_i / augment_margin_m, 0, 1)^augment_power``
     along the signed distance gradient at the query position ``position``,
@@ -288,6 +368,59 @@ def augmentation(
     normal = signed_distance_gradient(position, obstacle)
     out: FloatArray = magnitude[:, None] * normal
     return out
+
+
+@dataclass(frozen=True)
+class AugmentPoints:
+    """``augment_mode = "points"``: the additional LWR data points near the obstacle."""
+
+    #: indices of the samples whose positions carry an additional point, (K,)
+    index: np.ndarray
+    #: each point's weight relative to a sample's, (K,)
+    weight: FloatArray
+    #: each point's target velocity, (K, 2)
+    target: FloatArray
+
+
+def augment_points(
+    positions: FloatArray, position: FloatArray, obstacle: Cylinder, params: FisherParams
+) -> AugmentPoints:
+    """The additional data points from the signed distance field (Section VI-B).
+
+    Positions: the sampled positions within ``augment_margin_m`` of the
+    obstacle (inside it included), so the points need no policy call of
+    their own and share the samples' kernel weights. The obstacle is seen
+    from p_t as its tangent plane: ``d_i = d(p_t) + n . (x_i - p_t)``, the
+    signed distance field's first-order model at p_t, n its gradient there
+    (the outward normal). With ``ramp_i = 1 - d_i / augment_margin_m`` (0 at
+    the margin, 1 at the surface, above 1 inside), a point has the weight
+    ``augment_weight * ramp_i`` and the target
+    ``augment_gain * ramp_i^augment_power * n``.
+
+    Why so: both weight and target rise from 0 at the margin, so F is
+    continuous where points appear, and keep rising through the surface
+    into the obstacle, so the fitted field's slope along n, and with it the
+    attenuation of a push toward the obstacle, grows as the gripper closes
+    in. The exact distance would not do that: inside a thin pole it is a
+    cone that turns at the axis, and a ramp clipped at the surface is flat
+    inside; in both cases the fit near the surface sees less slope than
+    farther out. A single direction n, rather than each point's own radial
+    direction, keeps the repulsion from adding divergence across n: around
+    a thin pole the radial direction turns quickly and would slow motion
+    along the pole as much as toward it.
+    """
+    # One point: Python floats cost less than numpy's calls (see `make_spd`).
+    px, py = float(position[0]), float(position[1])
+    dx, dy = px - obstacle.x_m, py - obstacle.y_m
+    r = math.hypot(dx, dy)
+    normal = np.array([dx / r, dy / r]) if r > 1e-12 else np.array([1.0, 0.0])
+    d = (r - obstacle.radius_m) + (positions - position) @ normal
+    ramp = 1.0 - d / params.augment_margin_m
+    index = np.flatnonzero(ramp > 0.0)
+    ramp = ramp[index]
+    magnitude = params.augment_gain * ramp**params.augment_power
+    target: FloatArray = magnitude[:, None] * normal
+    return AugmentPoints(index, params.augment_weight * ramp, target)
 
 
 def compute_fisher(
@@ -324,9 +457,24 @@ def compute_fisher(
     y = actions[:, 1:, VELOCITY]
     # No sample can be within the margin when p_t is farther than margin + reach.
     clearance = math.hypot(position[0] - obstacle.x_m, position[1] - obstacle.y_m)
-    if params.augment and clearance - obstacle.radius_m < params.augment_margin_m + plan.reach_m:
+    near = clearance - obstacle.radius_m < params.augment_margin_m + plan.reach_m
+    smoother = plan.smoother
+    if params.augment and near and params.augment_mode == "targets":
         y = y + augmentation(x, position, obstacle, params)
-    pred = plan.smoother @ y  # (G, 5, 2)
+    elif params.augment and near:
+        extra = augment_points(x, position, obstacle, params)
+        if extra.index.size:
+            # The fit over the samples and the additional points together: the
+            # points' relative positions are those of their samples, so the
+            # kernel weights come from the plan, times each point's own weight.
+            diff = np.concatenate([plan.diff, plan.diff[:, extra.index]], axis=1)
+            weights = np.concatenate(
+                [plan.kernel, plan.kernel[:, extra.index] * extra.weight], axis=1
+            )
+            smoother = lwr_smoother(diff, weights, params.ridge)
+            targets = np.broadcast_to(extra.target, (n_goals, *extra.target.shape))
+            y = np.concatenate([y, targets], axis=1)
+    pred = smoother @ y  # (G, 5, 2)
     h = params.fd_step_m
     # H[:, i, j] = d v_i / d p_j by central differences of the LWR model.
     jac = np.empty((n_goals, 2, 2))

@@ -57,6 +57,7 @@ def dry_run(
     Example: study dry-run --participants 4 --sets 1 --out dry-run/
     """
     from study.runtime.dryrun import dry_run as run_dry
+    from study.runtime.dryrun import safety_summary
 
     pf = protocol_or_fail(protocol)
     console = make_console()
@@ -95,6 +96,8 @@ def dry_run(
         table = result.report.out_dir / "table1.md"
         if table.exists():
             console.print(table.read_text(), markup=False)
+        for line in safety_summary(result.report):
+            console.print(line, markup=False)
         console.print(f"report: {result.report.report_path}", markup=False)
     if failed:
         raise typer.Exit(code=1)

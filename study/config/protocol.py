@@ -207,11 +207,13 @@ def _params_model(cls: type[Any]) -> type[StrictModel]:
 
 if TYPE_CHECKING:  # made at run time from ngsc's dataclasses; a StrictModel to a type checker
     FisherParamsSpec: TypeAlias = StrictModel
+    NaturalGradientParamsSpec: TypeAlias = StrictModel
     BeliefParamsSpec: TypeAlias = StrictModel
     BlendingParamsSpec: TypeAlias = StrictModel
     AvoidanceParamsSpec: TypeAlias = StrictModel
 else:
     FisherParamsSpec = _params_model(ngsc.FisherParams)
+    NaturalGradientParamsSpec = _params_model(ngsc.NaturalGradientParams)
     BeliefParamsSpec = _params_model(ngsc.BeliefParams)
     BlendingParamsSpec = _params_model(ngsc.BlendingParams)
     AvoidanceParamsSpec = _params_model(ngsc.AvoidanceParams)
@@ -224,6 +226,7 @@ class Controllers(StrictModel):
     #: "analytic": `ngsc.AnalyticExpert`
     robot_policy: Literal["network", "analytic"] = "network"
     fisher: FisherParamsSpec = FisherParamsSpec()
+    natural_gradient: NaturalGradientParamsSpec = NaturalGradientParamsSpec()
     beliefs: BeliefParamsSpec = BeliefParamsSpec()
     blending: BlendingParamsSpec = BlendingParamsSpec()
     avoidance: AvoidanceParamsSpec = AvoidanceParamsSpec()
@@ -232,6 +235,7 @@ class Controllers(StrictModel):
         """The `ngsc.ControllerParams` these values describe."""
         return ngsc.ControllerParams(
             fisher=ngsc.FisherParams(**self.fisher.model_dump()),
+            natural_gradient=ngsc.NaturalGradientParams(**self.natural_gradient.model_dump()),
             beliefs=ngsc.BeliefParams(**self.beliefs.model_dump()),
             blending=ngsc.BlendingParams(**self.blending.model_dump()),
             avoidance=ngsc.AvoidanceParams(**self.avoidance.model_dump()),

@@ -40,7 +40,7 @@ import tomllib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import tomli_w
@@ -52,6 +52,9 @@ from study.errors import DryRunError
 from study.participants.traits import ParticipantTraits
 from study.record import database as storage
 from study.record.schema import Participant, Study, Trial
+
+if TYPE_CHECKING:
+    from analysis.report import AnalysisResult
 
 #: how many aborted attempts in a row end a participant's run in a dry-run
 MAX_CONSECUTIVE_ABORTS = 3
@@ -256,6 +259,27 @@ def dry_run(
     return DryRunResult(
         url, sorted(runs, key=lambda r: r.code), time.perf_counter() - started, resumed, report
     )
+
+
+def safety_summary(report: AnalysisResult) -> list[str]:
+    """The dry-run summary's safety lines: per method, the trials whose gripper entered the pole.
+
+    Read from the analysis' Safety table (`analysis.tables.safety_table`):
+    a heading, then one line per method with the trials that entered the
+    obstacle (the gripper centre inside it), the deepest entry and the total
+    time inside over all its trials.
+    """
+    lines = ["Safety (the gripper centre inside the obstacle):"]
+    for _, row in report.safety_table.iterrows():
+        n_entered, n_trials = int(row["n_entered"]), int(row["n_trials"])
+        text = f"  {row['method']}: {n_entered} of {n_trials} trials entered"
+        if n_entered:
+            text += (
+                f", deepest {row['deepest_cm']:.2f} cm, "
+                f"{row['total_time_inside_s']:.2f} s inside in total"
+            )
+        lines.append(text)
+    return lines
 
 
 #: thread-pool sizes of the numerical libraries, read when a worker imports them

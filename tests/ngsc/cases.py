@@ -59,3 +59,13 @@ def random_cases(
         pose = np.array([p[0], p[1], rng.uniform(-math.pi, math.pi)])
         yield Case(env, pose, a_h, StepContext(goals, env.obstacle, env.start.position))
         made += 1
+
+
+class ConstantField:
+    """The same robot action everywhere: a locally uniform field."""
+
+    def actions(self, states: np.ndarray) -> np.ndarray:
+        out = np.zeros((states.shape[0], 4))
+        out[:, :2] = [0.6, 0.8]
+        out[:, 2] = 1.0
+        return out

@@ -1,4 +1,7 @@
-"""The NG properties of DESIGN.md and the baselines' contracts, over seeded sweeps."""
+"""The NG properties of DESIGN.md and the baselines' contracts, over seeded sweeps.
+
+The speed laws, the augmentation and the sampling design: `test_speed_laws`.
+"""
 
 import math
 
@@ -14,6 +17,7 @@ from ngsc.controllers import (
     StepContext,
     arbitration,
     make_controller,
+    speed_law,
 )
 from ngsc.errors import InvalidBeliefsError, InvalidStateError, UnknownControllerError
 from ngsc.fisher import FisherParams
@@ -21,11 +25,10 @@ from ngsc.geometry import (
     STUDY_ENVIRONMENTS,
     TABLE_WORKSPACE,
     signed_distance,
-    signed_distance_gradient,
 )
 from ngsc.policy import AnalyticExpert
 
-from .cases import N_CASES, random_cases, random_environment
+from .cases import N_CASES, ConstantField, random_cases, random_environment
 
 EXPERT = AnalyticExpert()
 
@@ -40,25 +43,6 @@ def unit(angle: float) -> np.ndarray:
 
 
 # --- NG -----------------------------------------------------------------------------
-
-
-def test_ng_never_points_against_the_user_and_is_never_faster():
-    ng = make_controller("NG", policy=EXPERT)
-    for case in random_cases(seed=10):
-        u = ng.step(case.pose, case.a_h, case.context).command
-        assert u[:2] @ case.a_h[:2] >= 0.0
-        assert np.linalg.norm(u[:2]) <= np.linalg.norm(case.a_h[:2]) * (1 + 1e-12)
-        assert u[2] == case.a_h[2]  # yaw passes through
-
-
-class ConstantField:
-    """The same robot action everywhere: a locally uniform field."""
-
-    def actions(self, states: np.ndarray) -> np.ndarray:
-        out = np.zeros((states.shape[0], 4))
-        out[:, :2] = [0.6, 0.8]
-        out[:, 2] = 1.0
-        return out
 
 
 def test_uniform_robot_field_gives_the_user_full_authority():
@@ -101,30 +85,6 @@ def test_single_goal_authority_grows_with_distance_from_the_goal():
     assert grew > 0.9 * cases  # strictly rounder farther out, not merely flat
 
 
-def test_component_toward_the_obstacle_is_attenuated_within_5_cm():
-    """For commands within 75 degrees of straight at the pole, 0 to 5 cm from its surface."""
-    ng = make_controller("NG", policy=EXPERT)
-    rng = np.random.default_rng(14)
-    ratios = []
-    while len(ratios) < N_CASES:
-        env = random_environment(rng)
-        d = rng.uniform(0.0, 0.05)
-        p = env.obstacle.center + (env.obstacle.radius_m + d) * unit(rng.uniform(-math.pi, math.pi))
-        if not TABLE_WORKSPACE.contains(p):
-            continue
-        n = signed_distance_gradient(p, env.obstacle)
-        off = rng.uniform(-math.radians(75), math.radians(75))
-        direction = -n * math.cos(off) + np.array([-n[1], n[0]]) * math.sin(off)
-        a_h = np.array([*(0.1 * direction), 0.0])
-        goals = env.object_positions() if rng.random() < 0.5 else env.place.center[None]
-        u = ng.step([*p, rng.uniform(-3, 3)], a_h, StepContext(goals, env.obstacle, p))
-        toward_user = -n @ a_h[:2]
-        toward_exec = -n @ u.command[:2]
-        assert toward_exec < toward_user
-        ratios.append(toward_exec / toward_user)
-    assert np.median(ratios) < 0.5  # attenuated clearly, not by a rounding error
-
-
 def test_uncertain_beliefs_over_two_directions_give_a_rounder_F_inv():
     """Goals 45 to 135 degrees apart seen from s_t, within the assistance's reach.
 
@@ -161,7 +121,9 @@ def test_ng_logs_its_internals():
     assert out.F_inv.shape == (2, 2)
     assert out.beliefs.shape == (3,)
     assert out.robot_action is not None and out.robot_action.shape == (4,)
-    np.testing.assert_allclose(out.command[:2], out.F_inv @ [0.1, 0.05])
+    np.testing.assert_allclose(
+        out.command[:2], speed_law(out.F_inv, np.array([0.1, 0.05]), "metric")
+    )
 
 
 # --- LB -----------------------------------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -17,7 +18,7 @@ from typer.testing import CliRunner
 from study.cli import app
 from study.config.protocol import load_protocol
 from study.errors import DryRunError
-from study.runtime.dryrun import participant_traits, protocol_with_overrides
+from study.runtime.dryrun import participant_traits, protocol_with_overrides, safety_summary
 from study.runtime.session import init_study
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -60,6 +61,37 @@ def test_a_database_of_another_study_is_refused(tmp_path: Path) -> None:
     init_study(other, protocol_with_overrides(PAPER_PF, tmp_path, participants=8), simulated=True)
     with pytest.raises(DryRunError, match="not this dry-run's"):
         dry_run(PAPER_PF, tmp_path / "out", db=str(other), participants=4, analyze=False)
+
+
+def test_the_summary_has_a_safety_line_per_method(tmp_path: Path) -> None:
+    """Read from the analysis' Safety table: entered trials, deepest, total time inside."""
+    import warnings
+
+    from analysis.errors import AnalysisWarning
+    from analysis.report import analyze
+    from analysis.synthetic import SyntheticConfig, write_synthetic_study
+
+    db = f"sqlite:///{tmp_path / 'synthetic.db'}"
+    write_synthetic_study(
+        db, SyntheticConfig(n_participants=6, n_sets=2, control_rate_hz=8.0, seed=3)
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AnalysisWarning)
+        report = analyze(db, tmp_path / "report", figures=False)
+    lines = safety_summary(report)
+    assert lines[0].startswith("Safety")
+    table = report.safety_table.set_index("method")
+    assert [line.split(":")[0].strip() for line in lines[1:]] == list(table.index)
+    for line in lines[1:]:
+        method = line.split(":")[0].strip()
+        row = table.loc[method]
+        assert f"{int(row['n_entered'])} of {int(row['n_trials'])} trials entered" in line
+        if row["n_entered"]:
+            assert f"deepest {row['deepest_cm']:.2f} cm" in line
+            assert f"{row['total_time_inside_s']:.2f} s inside in total" in line
+        else:
+            assert "deepest" not in line
+    assert table["n_entered"].sum() > 0  # this synthetic study has an entry (DC)
 
 
 @pytest.mark.slow
@@ -113,6 +145,9 @@ def test_reduced_dry_run_through_the_cli(tmp_path: Path) -> None:
     assert (report / "report.md").exists() and (report / "table1.md").exists()
     assert "| NG" in result.output or "NG" in (report / "table1.md").read_text()
     assert "report:" in result.output
+    assert "Safety (the gripper centre inside the obstacle):" in result.output
+    for method in ("DC", "NG", "LB", "OA"):
+        assert re.search(rf"^  {method}: \d+ of 16 trials entered", result.output, re.M), method
     traits = json.loads((out / "participants.json").read_text())
     assert sorted(traits) == ["S01", "S02", "S03", "S04"]
 

@@ -43,6 +43,21 @@ def test_missing_controller_tables_take_ngsc_defaults(paper_text, write_protocol
     end = paper_text.index("[controllers.beliefs]")
     pf = load_protocol(write_protocol(paper_text[:start] + paper_text[end:]))
     assert pf.protocol.controllers.params().fisher == ngsc.FisherParams()
+    assert pf.protocol.controllers.params().natural_gradient == ngsc.NaturalGradientParams()
+
+
+def test_ng_settings_reach_the_controller_and_change_the_hash(paper, paper_text, write_protocol):
+    text = mutate(paper_text, 'speed_law = "metric"', 'speed_law = "user"')
+    text = mutate(text, 'augment_mode = "points"', 'augment_mode = "targets"')
+    text = mutate(text, 'sampling = "polar"', 'sampling = "gaussian"')
+    pf = load_protocol(write_protocol(text))
+    assert pf.controller_params.natural_gradient.speed_law == "user"
+    assert pf.controller_params.fisher.augment_mode == "targets"
+    assert pf.controller_params.fisher.sampling == "gaussian"
+    assert paper.controller_params.natural_gradient.speed_law == "metric"
+    assert pf.hash != paper.hash
+    controller = ngsc.make_controller("NG", pf.controller_params, ngsc.AnalyticExpert())
+    assert controller.params.natural_gradient.speed_law == "user"
 
 
 def test_task_and_display_defaults_are_the_task_core_and_scene_defaults(
@@ -103,7 +118,11 @@ BAD_FILES = [
     ("axes collide", "wz = { axis = 2", "wz = { axis = 1", "joystick: vy and wz both use axis 1"),
     ("ngsc range", "n_samples = 48", "n_samples = 2", "controllers.fisher: n_samples"),
     ("belief method", 'method = "distance"', 'method = "bayes"', "controllers.beliefs.method"),
-    ("bad version", 'version = "1.1.0"', 'version = "one"', "version"),
+    ("bad version", 'version = "1.2.0"', 'version = "one"', "version"),
+    ("speed law", 'speed_law = "metric"', 'speed_law = "fast"', "controllers.natural_gradient"),
+    ("sampling", 'sampling = "polar"', 'sampling = "sobol"', "controllers.fisher.sampling"),
+    ("augment mode", 'augment_mode = "points"', 'augment_mode = "x"', "controllers.fisher"),
+    ("ring size", "ring_points = 8", "ring_points = 7", "controllers.fisher: the polar design"),
     ("negative seed", "seed = 2020", "seed = -1", "seed"),
     ("inline overlap", "x_m = 0.36, y_m = 0.34", "x_m = 0.29, y_m = 0.21", "environments[0]"),
     ("misspelled section", "[practice]", "[practise]", "practice: required field is missing"),

@@ -183,10 +183,10 @@ def display():
 
 @pytest.mark.gui
 @pytest.mark.slow
-def test_check_station_with_the_keyboard_in_the_real_window(display: str) -> None:
+def test_check_station_with_the_keyboard_in_the_real_window(display: str, tmp_path) -> None:
     env = {**os.environ, "DISPLAY": display}
     cmd = [sys.executable, "-m", "study.cli", "check-station", "--device", "keyboard"]
-    cmd += ["--window", "640x400", "--seconds", "2"]
+    cmd += ["--window", "640x400", "--seconds", "2", "--log", str(tmp_path / "pybullet.log")]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180, cwd=REPO)
     out = res.stdout.splitlines()
     verdict = [x for x in out if x.startswith(("PASS: ", "FAIL: "))]
