@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 from sqlalchemy.exc import SQLAlchemyError
 
-from analysis.errors import AnalysisWarning, Error
+from analysis.errors import AnalysisWarning, Error, InvalidOptionError
 
 
 def database_url(db: str) -> str:
@@ -75,13 +75,13 @@ def analyze_command(
         ),
     ] = False,
     failures: Annotated[
-        str,
+        Literal["exclude", "include"],
         typer.Option(
             "--failures", help="Timed-out trials in the metrics: exclude (default) or include."
         ),
     ] = "exclude",
     slow_trials: Annotated[
-        str,
+        Literal["keep", "exclude"],
         typer.Option(
             "--slow-trials",
             help="Trials whose loop ran under 90 % of the protocol's rate over some second"
@@ -90,7 +90,7 @@ def analyze_command(
         ),
     ] = "keep",
     missing: Annotated[
-        str,
+        Literal["mixedlm", "refuse"],
         typer.Option(
             "--missing",
             help="Empty participant x method cells: mixedlm (mixed model, default) or refuse.",
@@ -111,33 +111,67 @@ def analyze_command(
 
     Without the trials whose loop ran slow: study analyze --db study.db --slow-trials exclude
     """
+    try:
+        run_analyze(
+            db=db,
+            out=out,
+            by_set=by_set,
+            by_environment=by_environment,
+            exclude_participant=exclude_participant,
+            exclude_trial=exclude_trial,
+            exclude_not_run=exclude_not_run,
+            failures=failures,
+            slow_trials=slow_trials,
+            missing=missing,
+            figures=figures,
+            progress=progress,
+        )
+    except (Error, SQLAlchemyError) as e:
+        # one line, as every `study` command prints an error; 2 for a bad option
+        lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+        typer.echo(f"error: {' '.join(lines) or type(e).__name__}", err=True)
+        raise typer.Exit(code=2 if isinstance(e, InvalidOptionError) else 1) from None
+
+
+def run_analyze(
+    *,
+    db: str,
+    out: Path,
+    by_set: bool = False,
+    by_environment: bool = False,
+    exclude_participant: list[str] | None = None,
+    exclude_trial: list[str] | None = None,
+    exclude_not_run: bool = False,
+    failures: Literal["exclude", "include"] = "exclude",
+    slow_trials: Literal["keep", "exclude"] = "keep",
+    missing: Literal["mixedlm", "refuse"] = "mixedlm",
+    figures: bool = True,
+    progress: bool = True,
+) -> None:
+    """`analyze_command`'s work, raising its errors (`study analyze` prints them its way)."""
     # Imported here: pandas, statsmodels, pingouin and matplotlib take seconds
     # to import, which every other `study` command would otherwise pay.
     from analysis.report import Exclusion, analyze
 
-    try:
-        exclusions = [Exclusion.parse("participant", e) for e in exclude_participant or []]
-        exclusions += [Exclusion.parse("trial", e) for e in exclude_trial or []]
-        with warnings.catch_warnings():
-            # echo prints every warning once; the Python copy would repeat it.
-            warnings.simplefilter("ignore", AnalysisWarning)
-            result = analyze(
-                database_url(db),
-                out,
-                by_set=by_set,
-                by_environment=by_environment,
-                exclusions=exclusions,
-                exclude_not_run=exclude_not_run,
-                failures=failures,  # type: ignore[arg-type]
-                slow_trials=slow_trials,  # type: ignore[arg-type]
-                missing=missing,  # type: ignore[arg-type]
-                progress=progress,
-                figures=figures,
-                echo=lambda msg: typer.echo(msg, err=msg.startswith("WARNING")),
-            )
-    except (Error, SQLAlchemyError) as e:
-        typer.echo(f"Error: {str(e).splitlines()[0]}", err=True)
-        raise typer.Exit(code=1) from e
+    exclusions = [Exclusion.parse("participant", e) for e in exclude_participant or []]
+    exclusions += [Exclusion.parse("trial", e) for e in exclude_trial or []]
+    with warnings.catch_warnings():
+        # echo prints every warning once; the Python copy would repeat it.
+        warnings.simplefilter("ignore", AnalysisWarning)
+        result = analyze(
+            database_url(db),
+            out,
+            by_set=by_set,
+            by_environment=by_environment,
+            exclusions=exclusions,
+            exclude_not_run=exclude_not_run,
+            failures=failures,
+            slow_trials=slow_trials,
+            missing=missing,
+            progress=progress,
+            figures=figures,
+            echo=lambda msg: typer.echo(msg, err=msg.startswith("WARNING")),
+        )
     typer.echo(f"Report: {result.report_path}")
 
 

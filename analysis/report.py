@@ -45,8 +45,9 @@ import sqlalchemy as sa
 
 from analysis import figures as plots
 from analysis import tables
-from analysis.errors import AnalysisWarning, InvalidOptionError, NoDataError
+from analysis.errors import AnalysisWarning, InvalidOptionError, NoDataError, SchemaError
 from analysis.load import StudyData, load_study
+from analysis.load import make_engine as _make_engine
 from analysis.metrics import (
     METRIC_LONG_NAMES,
     METRIC_UNITS,
@@ -105,6 +106,11 @@ class Exclusion:
             raise InvalidOptionError(
                 f"exclusion must look like ID=reason (e.g. P03=left early), got {text!r}"
             )
+        if kind == "trial" and not target.strip().isdigit():
+            raise InvalidOptionError(
+                "a trial is excluded by its id (a number, trials.id: e.g. 123=reason),"
+                f" got {text!r}"
+            )
         return cls(kind, target.strip(), reason.strip())
 
 
@@ -137,6 +143,109 @@ class AnalysisResult:
     safety_cells: pd.DataFrame
     safety_stats: SafetyStats
     breakdowns: list[Breakdown] = field(default_factory=list)
+
+
+def _verify(db_url: str | sa.Engine) -> tuple[list[str], str | None]:
+    """The report's "Database verification" lines, and a warning if it found problems.
+
+    `study.record.schema.integrity_check`, what ``study verify`` runs: every
+    completed trial's content hash recomputed, rows missing or orphaned, the
+    tamper triggers in place. A database of another schema version than
+    `SCHEMA_VERSION` (no content hashes) is said to be unverified.
+    """
+    from analysis.synthetic import CREATED_BY
+    from study.record.schema import SCHEMA_VERSION, integrity_check
+
+    lines = ["## Database verification", ""]
+    engine = _make_engine(db_url)
+    try:
+        meta = sa.MetaData()
+        meta.reflect(engine, only=lambda name, _: name == "meta")
+        with engine.connect() as conn:
+            t = meta.tables["meta"]
+            made_by = conn.execute(
+                sa.select(t.c.value).where(t.c.key == "created_by")
+            ).scalar_one_or_none()
+        if made_by == CREATED_BY:  # made up rows, never recorded: nothing to verify
+            lines += ["Not verified: synthetic test data (`analysis.synthetic`).", ""]
+            return lines, None
+        check = integrity_check(engine)
+    finally:
+        if not isinstance(db_url, sa.Engine):
+            engine.dispose()
+    if check.ok:
+        lines += [
+            f"`study verify` finds nothing wrong: the {check.trials_checked} completed trials"
+            " match the content hashes stored when they completed; no trial, attempt or"
+            " sample is missing or orphaned, and the tamper triggers are in place.",
+            "",
+        ]
+        return lines, None
+    kinds: dict[str, int] = {}
+    for problem in check.problems:
+        kinds[problem.kind] = kinds.get(problem.kind, 0) + 1
+    if set(kinds) == {"schema"}:
+        lines += [
+            f"Not verified: {check.problems[0].message} (this database has no content hashes"
+            f" to check; schema version {SCHEMA_VERSION} databases have).",
+            "",
+        ]
+        return lines, None
+    found = ", ".join(f"{n} {kind}" for kind, n in sorted(kinds.items()))
+    lines += [
+        f"`study verify` finds {len(check.problems)} problem(s) ({found}) in the"
+        f" {check.trials_checked} completed trials checked; the analysis uses the data as"
+        " they are now:",
+        "",
+        *(f"- {problem}" for problem in check.problems[:50]),
+        *([f"- ... and {len(check.problems) - 50} more"] if len(check.problems) > 50 else []),
+        "",
+    ]
+    note = (
+        f"database verification (as `study verify`) found {len(check.problems)} problem(s)"
+        f" ({found}): the data may have been changed or lost since they were recorded; see"
+        " report.md, Database verification"
+    )
+    return lines, note
+
+
+def check_schema_version(db_url: str | sa.Engine) -> str:
+    """The database's schema version; `SchemaError` unless it is one this analysis reads.
+
+    It reads versions 1 to `study.record.schema.SCHEMA_VERSION` (the columns
+    of older versions it lacks are optional, `analysis.load`); another
+    version, or none (no ``meta`` row ``schema_version``), is refused.
+    """
+    from study.record.schema import SCHEMA_VERSION
+
+    engine = _make_engine(db_url)
+    try:
+        meta = sa.MetaData()
+        meta.reflect(engine, only=lambda name, _: name == "meta")
+        if "meta" not in meta.tables:
+            version = None
+        else:
+            table = meta.tables["meta"]
+            with engine.connect() as conn:
+                version = conn.execute(
+                    sa.select(table.c.value).where(table.c.key == "schema_version")
+                ).scalar_one_or_none()
+        source = engine.url.render_as_string(hide_password=True)
+    finally:
+        if not isinstance(db_url, sa.Engine):
+            engine.dispose()
+    known = [str(v) for v in range(1, SCHEMA_VERSION + 1)]
+    if version is None:
+        raise SchemaError(
+            f"{source} records no schema version (no meta row 'schema_version'): it is not a"
+            " study database this analysis can read"
+        )
+    if str(version) not in known:
+        raise SchemaError(
+            f"{source} has schema version {version}; this analysis reads versions"
+            f" {known[0]} to {known[-1]}: analyse it with the ngsc-study release that wrote it"
+        )
+    return str(version)
 
 
 def analyze(
@@ -181,7 +290,12 @@ def analyze(
     out.mkdir(parents=True, exist_ok=True)
     say = echo or (lambda _msg: None)
 
+    check_schema_version(db_url)
+    verification, verify_note = _verify(db_url)
     study = load_study(db_url, progress=progress)
+    t = study.trials
+    if not ((t["status"] == "completed") & ~t["practice"].fillna(False).astype(bool)).any():
+        raise NoDataError(f"no completed, non-practice trials in {study.source}")
     metrics = trial_metrics(study.trials, study.samples, study.environments)
     if metrics.empty:
         raise NoDataError(f"no completed, non-practice trials in {study.source}")
@@ -223,6 +337,8 @@ def analyze(
             + ", ".join(map(str, metrics.loc[no_samples, "trial_id"]))
         )
     notes += _integrity_notes(study, metrics)
+    if verify_note:
+        notes.append(verify_note)
     used = metrics[metrics["used"]]
     for metric in METRICS:
         empty = used[used[metric].isna()]
@@ -300,7 +416,7 @@ def analyze(
     safety_lines = _safety_section(metrics, safety, safety_stats, safety_files, out)
     text = _report_text(
         study, metrics, cell_means, table, stats, breakdowns, files, notes, exclusions,
-        failures, missing, levels, out, slow_trials, safety_lines,
+        failures, missing, levels, out, slow_trials, safety_lines, verification,
     )  # fmt: skip
     _write(report_path, text)
     say(f"Wrote {len(files) + 1} files to {out} (see {report_path})")
@@ -903,6 +1019,7 @@ def _report_text(
     out: Path,
     slow_trials: str = "keep",
     safety_lines: Sequence[str] = (),
+    verification: Sequence[str] = (),
 ) -> str:
     t = study.trials
     main = t[~t["practice"].fillna(False).astype(bool)]
@@ -915,6 +1032,7 @@ def _report_text(
         f"Database: `{study.source}`. Participants: {n_part}. Methods: {', '.join(levels)}.",
         "",
         *_provenance(study, metrics),
+        *verification,
         "## Data",
         "",
         f"- Trial rows: {len(t)} ({int(t['practice'].fillna(False).sum())} practice, "

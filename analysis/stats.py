@@ -219,6 +219,15 @@ def rm_anova(
             f"missing: {describe_missing(cells, within, subject)}"
         )
     frame = data[[subject, within, dv]].astype({within: str})
+    if frame[within].nunique() < 2:  # a pilot that has run one method
+        row = _empty_row(dv, "rm_anova")
+        row.update(
+            status="undefined",
+            n_subjects=int(frame[subject].nunique()),
+            df1=0.0,
+            note="F is undefined: the ANOVA needs at least two methods",
+        )
+        return pd.DataFrame([row], columns=list(ANOVA_COLUMNS))
     if frame[subject].nunique() < 2:  # pingouin divides by zero (a pilot of one person)
         row = _empty_row(dv, "rm_anova")
         row.update(
@@ -298,7 +307,19 @@ def mixed_model(
         }
     )
     frame = frame[np.isfinite(frame["y"])]
-    term = f"C(cond, Treatment({levels[0]!r}))"
+    present = [lvl for lvl in levels if lvl in set(frame["cond"])]
+    if len(present) < 2 or frame["subj"].nunique() < 2:
+        # a pilot: one method or one participant with values; nothing to fit
+        row = _empty_row(dv, "mixedlm")
+        row.update(
+            status="undefined",
+            n_subjects=int(frame["subj"].nunique()),
+            note="MixedLM is undefined: it needs values under at least two methods and"
+            " from at least two participants",
+        )
+        return pd.DataFrame([row], columns=list(ANOVA_COLUMNS)), pd.DataFrame()
+    # the reference level: the first of ``levels`` that has values
+    term = f"C(cond, Treatment({present[0]!r}))"
     try:
         return _fit_mixed(frame, dv, within, term)
     except (np.linalg.LinAlgError, ValueError) as e:
@@ -361,6 +382,8 @@ def pairwise(
     the pairs that were tested (pingouin cannot test such a pair).
     """
     levels = list(levels) if levels is not None else sorted(data[within].astype(str).unique())
+    if len(levels) < 2:  # a pilot that has run one method: there is no pair to test
+        return pd.DataFrame(columns=list(POSTHOC_COLUMNS))
     wide = data.astype({within: str}).pivot(index=subject, columns=within, values=dv)
     wide = wide.reindex(columns=levels)
     long = wide.reset_index().melt(id_vars=subject, var_name=within, value_name=dv)
@@ -437,8 +460,10 @@ def _sparse_pairwise(
                 nan_policy="pairwise",
             ).iloc[0]  # fmt: skip
             sign = 1.0 if str(r["A"]) == a else -1.0
-            row.update(T=sign * float(r["T"]), dof=float(r["dof"]), p_unc=float(r["p_unc"]))
-            row.update(hedges=sign * float(r["hedges"]))
+            # pingouin leaves T, p and g out when the paired differences are all zero
+            row.update(T=sign * float(r.get("T", np.nan)), dof=float(r.get("dof", np.nan)))
+            row.update(p_unc=float(r.get("p_unc", np.nan)))
+            row.update(hedges=sign * float(r.get("hedges", np.nan)))
         rows.append(row)
     res = pd.DataFrame(rows, columns=["A", "B", "T", "dof", "p_unc", "hedges"])
     tested = res["p_unc"].notna().to_numpy()

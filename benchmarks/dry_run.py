@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from trial_loop import bare_ik, ng_trial  # noqa: E402
 
 import ngsc  # noqa: E402
+from study.config.protocol import load_protocol  # noqa: E402
 from study.runtime.dryrun import dry_run  # noqa: E402
 from study.sim.scene import Scene, SceneConfig  # noqa: E402
 
@@ -60,7 +61,7 @@ def main() -> None:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     result = dry_run(
-        ROOT / "protocols" / "ngsc_2020.toml",
+        load_protocol(ROOT / "protocols" / "ngsc_2020.toml"),
         out,
         participants=args.participants,
         sets=args.sets,

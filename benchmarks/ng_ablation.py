@@ -26,8 +26,9 @@ Run (everything: about 10 minutes on 2 shared cores, 8 of them the cohorts)::
    trial: entered, deepest entry, time inside; `analysis.metrics`).
 
    *Same participants in every arm.* A simulated participant's traits come
-   from ``[protocol seed, participant number]``, each attempt's noise from
-   ``[protocol seed, participant number, schedule index, attempt]``, every
+   from ``[protocol seed, participant number]``, each trial's noise from
+   ``[protocol seed, participant number, schedule index, 1]`` (every attempt
+   of a trial the same), every
    trial's controller seed (NG's sample design) from the protocol seed
    (`study.runtime.dryrun`, `study.design.schedule`), and the schedule
    (method and environment orders) from the seed and ``[design]``. The arms

@@ -1,9 +1,10 @@
 """Storage benchmark: write one 60 s trial at 30 Hz (1,800 samples) to SQLite.
 
-Compares, in the same run and on the same database file (WAL, synchronous=FULL,
-foreign keys on), the recorder's write of a finished trial
-(`study.record.recorder.TrialRecorder.finish`: read the trial row, insert the samples
-and events through SQLAlchemy, set the outcome, one transaction) with a bare
+Compares, in the same run and on the same database file (rollback journal,
+synchronous=FULL, foreign keys on, the tamper triggers in place), the
+recorder's write of a finished trial (`study.record.recorder.TrialRecorder.finish`:
+read the trial row, insert the samples and events through SQLAlchemy, set the
+outcome and the content hash, one transaction) with a bare
 ``sqlite3`` ``executemany`` of the same sample rows plus its commit. The two
 alternate, so load from other work on the machine hits both alike.
 
@@ -89,7 +90,7 @@ def main() -> None:
         bare = sqlite3.connect(db)
         bare.execute("PRAGMA foreign_keys=ON")
         bare.execute("PRAGMA synchronous=FULL")
-        assert bare.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        assert bare.execute("PRAGMA journal_mode").fetchone()[0] == "delete"
 
         ours_s: list[float] = []
         bare_s: list[float] = []

@@ -19,7 +19,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
-from typing import overload
+from typing import Any, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -453,3 +453,18 @@ def _study_environments() -> Mapping[str, Environment]:
 
 #: The four environments of the user study, by name; protocols refer to these names.
 STUDY_ENVIRONMENTS: Mapping[str, Environment] = _study_environments()
+
+
+def environment_spec(env: Environment) -> dict[str, Any]:
+    """``env``'s geometry as plain JSON-ready values (what a study database stores for it)."""
+
+    def cyl(c: Cylinder) -> dict[str, float]:
+        return {"x_m": c.x_m, "y_m": c.y_m, "radius_m": c.radius_m, "height_m": c.height_m}
+
+    return {
+        "objects": [cyl(o) for o in env.objects],
+        "target_index": env.target_index,
+        "obstacle": cyl(env.obstacle),
+        "place": cyl(env.place),
+        "start": {"x_m": env.start.x_m, "y_m": env.start.y_m, "yaw_rad": env.start.yaw_rad},
+    }

@@ -74,3 +74,71 @@ class ParticipantConfigError(Error, ValueError):
 
 class DryRunError(Error):
     """A dry-run that cannot start or finish (a database of another study, a participant stuck)."""
+
+
+# --- issue 15: PROTOCOL ---
+
+
+class ProtocolChangeRefusedError(ProtocolMismatchError):
+    """A changed protocol changes what may not change mid-study; the message lists each field.
+
+    What may change is `study.config.protocol.CHANGEABLE_FIELDS`;
+    ``--accept-protocol-change`` does not override this refusal.
+    """
+
+
+# --- issue 15: STORAGE ---
+
+
+class EnvironmentConflictError(StorageError):
+    """A protocol's environments are already stored with other geometry."""
+
+
+class UnsavedTrialError(StorageError):
+    """An attempt could not be written; the message says where its data is saved and its state.
+
+    ``rescue_path`` is the JSON rescue file (None if even that could not be
+    written); ``marked_aborted`` whether the attempt is stored as aborted
+    (it runs again), else it is still ``running``.
+    """
+
+    def __init__(
+        self, message: str, rescue_path: str | None = None, marked_aborted: bool = False
+    ) -> None:
+        super().__init__(message)
+        self.rescue_path = rescue_path
+        self.marked_aborted = marked_aborted
+
+    def __reduce__(self) -> tuple[type, tuple[str, str | None, bool]]:  # pickles whole
+        return (type(self), (str(self), self.rescue_path, self.marked_aborted))
+
+
+class RescueFileError(Error, ValueError):
+    """A file given to ``study recover-unsaved`` is unreadable or not a rescue file (bad input)."""
+
+
+class RescueImportError(StorageError):
+    """A rescue file does not match the database's trial, or was imported already."""
+
+
+# --- issue 15: CLI ---
+
+
+class DatabaseLocationError(StorageError, ValueError):
+    """``--db`` names what cannot be a study database: a folder, a file that is not SQLite,
+    a missing folder, an unknown URL scheme (bad input: exit 2)."""
+
+
+class DatabaseUnavailableError(StorageError):
+    """The database cannot be used now: locked by another writer, read-only, damaged or
+    truncated, its server unreachable, its driver not installed, the disk full."""
+
+
+class OutputPathError(Error, ValueError):
+    """An output path that cannot be right: a folder where a file goes (or the reverse), a
+    parent folder that does not exist (bad input: exit 2)."""
+
+
+class OutputWriteError(Error):
+    """An output cannot be written: no permission, a read-only file system, a full disk, or
+    a folder that is not empty (``study export`` without ``--force``)."""

@@ -45,6 +45,7 @@ _NOT_COPIED = shutil.ignore_patterns(
     "*.db",
     "*.db-wal",
     "*.db-shm",
+    "*.db-journal",
     "dry-run",
     "dry-run-full",
     "report",

@@ -13,10 +13,13 @@ Each command parses its options, reads and validates the protocol once,
 calls one library function, and exits with a clear code. May import
 everything of `ngsc`, `study` and `analysis`; nothing imports it.
 
-Exit codes: 0 done; 1 refused or failed (database state, protocol changed,
-runner missing, trial aborted); 2 bad input (invalid protocol file, a
-participant count that cannot balance, participant ID, usage); 130
-interrupted with Ctrl-C (the trial is stored as aborted and runs again on
+Every error is one line on stderr, ``error: ...`` (``study --debug COMMAND``
+adds the traceback); ``study --version`` prints the version. Exit codes
+(`study.cli.common`): 0 done; 1 refused or failed (database state, protocol
+changed, runner missing, trial aborted, an output that cannot be written);
+2 bad input (usage, an invalid protocol file, a participant count that
+cannot balance, participant ID, a --db that cannot be a database); 130
+interrupted with Ctrl-C (nothing is left running; the command says how to
 resume).
 
 Example::
@@ -28,12 +31,16 @@ Example::
     study export --db study.db --out export/
 """
 
+from typing import Annotated
+
 import typer
 
 from study.cli import data, devices_cmd, plan, policy, session, simulate, station
+from study.cli.common import STATE, StudyGroup
 
 app = typer.Typer(
     name="study",
+    cls=StudyGroup,
     help=(
         "Run, store and export the Natural Gradient Shared Control user study.\n\n"
         "Example: study init --protocol protocols/ngsc_2020.toml && study run --participant P01"
@@ -41,8 +48,39 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     rich_markup_mode=None,
+    pretty_exceptions_enable=False,
 )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from study import __version__
+
+        typer.echo(f"study (ngsc-study) {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", is_eager=True, callback=_print_version, help="Print the version and exit."
+        ),
+    ] = False,
+    debug: Annotated[
+        bool,
+        typer.Option(
+            "--debug",
+            help="Print the traceback of an error after its one line (env STUDY_DEBUG=1).",
+        ),
+    ] = False,
+) -> None:
+    """Run, store and export the Natural Gradient Shared Control user study."""
+    STATE.debug = STATE.debug or debug
+
 
 for group in (plan.app, session.app, data.app, simulate.app, devices_cmd.app, policy.app):
     app.add_typer(group)
 app.add_typer(station.app)
+app.add_typer(__import__("study.cli.storage_cmd", fromlist=["app"]).app)  # verify, recover-unsaved

@@ -2,19 +2,36 @@
 
 from __future__ import annotations
 
+import functools
+import shlex
 import sys
+from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn
 
-from analysis.cli import analyze_command
+from analysis.cli import analyze_command, run_analyze
 from study import errors
-from study.cli.common import DbOption, fail, make_console
+from study.cli.common import (
+    EXIT_INTERRUPTED,
+    DbOption,
+    fail,
+    make_console,
+    open_db_or_fail,
+    output_dir_or_fail,
+)
 from study.record.database import DEFAULT_DB
 
 app = typer.Typer()
+
+
+class ExportFormat(StrEnum):
+    """``study export --format`` (`study.record.export.FORMATS`)."""
+
+    csv = "csv"
+    parquet = "parquet"
 
 
 @app.command()
@@ -24,21 +41,35 @@ def export(
         Path, typer.Option(help="Directory for the exported files.", file_okay=False)
     ] = Path("export"),
     fmt: Annotated[
-        list[str] | None,
+        list[ExportFormat] | None,
         typer.Option("--format", help="csv, parquet, or both (repeat the option)."),
     ] = None,
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force",
+            help="Replace an earlier export in a folder that is not empty (only an export's"
+            " files may be there; none of them is left behind).",
+        ),
+    ] = False,
 ) -> None:
     """Export every table (trials, samples, events, ...) as CSV and Parquet.
 
+    Reads only (a read-only database or folder works). The files are written
+    beside --out first and moved in place at the end, so an interrupted or
+    failed export changes nothing, and a folder that is not empty is refused
+    unless --force.
+
     Example: study export --db study.db --out export/ --format csv --format parquet
     """
-    from study.record.export import FORMATS, export_database
+    from study.record.export import FORMATS, check_out_dir, export_database
 
-    formats = tuple(fmt) if fmt else FORMATS
-    for f in formats:
-        if f not in FORMATS:
-            make_console(stderr=True).print(f"error: --format must be csv or parquet, got {f!r}")
-            raise typer.Exit(code=2)
+    formats = tuple(f.value for f in fmt) if fmt else FORMATS
+    url = open_db_or_fail(db, "read")
+    try:
+        check_out_dir(out, force=force)
+    except errors.Error as e:
+        fail(e)
     progress = Progress(
         TextColumn("{task.description}"),
         BarColumn(),
@@ -56,7 +87,14 @@ def export(
 
     try:
         with progress:
-            exported = export_database(db, out, formats=formats, progress=tick)
+            exported = export_database(url, out, formats=formats, progress=tick, force=force)
+    except KeyboardInterrupt:
+        again = shlex.join(["study", "export", "--db", db, "--out", str(out)])
+        make_console(stderr=True).print(
+            f"interrupted: nothing was exported, {out} is as it was; run `{again}` again",
+            markup=False,
+        )
+        raise typer.Exit(code=EXIT_INTERRUPTED) from None
     except errors.Error as e:
         fail(e)
     console = make_console()
@@ -65,4 +103,28 @@ def export(
         console.print(f"{t.table}: {t.rows} rows -> {files}", markup=False)
 
 
-app.command("analyze")(analyze_command)
+@functools.wraps(analyze_command)
+def analyze(*args: Any, **kwargs: Any) -> None:
+    # `analysis.cli.analyze_command` with the database checked and opened as every other
+    # command opens it (read-only when its file or folder is), and --out checked first
+    db = kwargs.get("db", DEFAULT_DB)
+    kwargs["db"] = open_db_or_fail(db, "read")
+    out = kwargs.get("out")
+    if isinstance(out, Path):
+        output_dir_or_fail(out, "--out")
+    try:
+        run_analyze(*args, **kwargs)
+    except KeyboardInterrupt:
+        make_console(stderr=True).print(
+            f"interrupted: the report in {out} is incomplete (the database is unchanged);"
+            " run the same `study analyze` again",
+            markup=False,
+        )
+        raise typer.Exit(code=EXIT_INTERRUPTED) from None
+    except (typer.Exit, typer.BadParameter):
+        raise
+    except Exception as e:  # analysis errors, database errors: one line, the --db as given
+        fail(e)
+
+
+app.command("analyze")(analyze)

@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from study.cli.common import fail
 from study.devices.joystick import init_pygame_input, list_joysticks
 from study.errors import DeviceError
 
@@ -38,11 +39,9 @@ def devices(
     try:
         sticks = list_joysticks()
     except DeviceError as e:
-        Console(stderr=True).print(f"error: {e}", markup=False)
-        raise typer.Exit(code=1) from None
+        fail(e)
     if not sticks:
-        console.print("no joystick found: plug it in (pygame sees none)")
-        raise typer.Exit(code=1)
+        fail("no joystick found: plug it in (pygame sees none)")
     table = Table("index", "name", "axes", "buttons", "hats")
     for s in sticks:
         table.add_row(str(s.index), s.name, str(s.axes), str(s.buttons), str(s.hats))
@@ -50,8 +49,7 @@ def devices(
     if list_only:
         return
     if index >= len(sticks):
-        Console(stderr=True).print(f"error: no joystick {index}; there are {len(sticks)}")
-        raise typer.Exit(code=1)
+        fail(f"no joystick {index}; there are {len(sticks)} (--index 0 to {len(sticks) - 1})")
     pygame = init_pygame_input()
     js = pygame.joystick.Joystick(index)
     console.print(f"live values of {js.get_name()!r} (Ctrl-C to stop)", markup=False)

@@ -9,7 +9,17 @@ import typer
 from rich.table import Table
 
 from study import errors
-from study.cli.common import DbOption, ProtocolOption, fail, make_console, protocol_or_fail
+from study.cli.common import (
+    DbOption,
+    ProtocolOption,
+    describe,
+    fail,
+    make_console,
+    open_db_or_fail,
+    output_file_or_fail,
+    protocol_or_fail,
+    writing,
+)
 from study.config.protocol import DEFAULT_PROTOCOL
 from study.record.database import DEFAULT_DB
 
@@ -39,6 +49,7 @@ def schedule(
     """
     from study.design.schedule import build_schedule
 
+    output_file_or_fail(csv_path, "--csv")
     pf = protocol_or_fail(protocol)
     try:
         sched = build_schedule(
@@ -88,7 +99,11 @@ def schedule(
     console.print(f"balance: {ok} of {len(sched.balance.checks)} checks hold")
     for line in lines if not sched.balance.balanced else lines[:2]:
         console.print(f"  {line}", markup=False)
-    csv_path.write_text(sched.to_csv(), encoding="utf-8")
+    try:
+        with writing(csv_path, "--csv"):
+            csv_path.write_text(sched.to_csv(), encoding="utf-8")
+    except errors.Error as e:
+        fail(e)
     console.print(f"wrote {csv_path} ({len(sched.trials)} trials)")
 
 
@@ -110,10 +125,35 @@ def init(
     from study.runtime.session import init_study
 
     pf = protocol_or_fail(protocol)
+    url = open_db_or_fail(db, "create")
+    created = _sqlite_path(url)
+    existed = created is not None and created.exists()
     try:
-        result = init_study(db, pf, allow_unbalanced=allow_unbalanced, simulated=simulated)
+        result = init_study(url, pf, allow_unbalanced=allow_unbalanced, simulated=simulated)
+    except errors.StorageError as e:
+        state = _study_state(url) if "not empty" in str(e) else None
+        if state == "concurrent":
+            fail(errors.StorageError(_CONCURRENT.format(db=db)))
+        if state == "unfinished":
+            fail(
+                errors.StorageError(
+                    f"database {db} holds an unfinished `study init` (its tables, but no study:"
+                    " the init was interrupted or failed); delete it and run init again"
+                )
+            )
+        fail(e)
     except errors.Error as e:
         fail(e)
+    except Exception as e:
+        message, code = describe(e)
+        if created is not None and not existed and "disk is full" in message:
+            # nothing of the study was committed: leave no half-made database behind
+            for path in (created, *(created.with_name(created.name + s) for s in _SIDE_FILES)):
+                path.unlink(missing_ok=True)
+            message += f" ({created} was not created)"
+        elif "already exists" in message or "UNIQUE constraint failed: meta" in message:
+            message = _CONCURRENT.format(db=db)
+        fail(message, code)
     console = make_console()
     console.print(
         f"created {db}: study {result.study_name} (protocol hash {result.protocol_hash[:12]}),"
@@ -124,3 +164,52 @@ def init(
         console.print(f"warning: {note}", markup=False)
     first = result.schedule.plans[0].code
     console.print(f"next: study run --participant {first} --db {db}", markup=False)
+
+
+#: SQLite's files beside a database: rollback journal, write-ahead log, shared memory
+_SIDE_FILES = ("-journal", "-wal", "-shm")
+
+
+def _sqlite_path(url: str) -> Path | None:
+    """The file of a plain SQLite URL (``sqlite:///PATH``), else None."""
+    prefix = "sqlite:///"
+    if url.startswith(prefix) and url != "sqlite:///:memory:" and "?" not in url:
+        return Path(url.removeprefix(prefix))
+    return None
+
+
+_CONCURRENT = (
+    "database {db} was created by another `study init` at the same time; use that study"
+    " (`study status --db {db}`), or delete it and run init once"
+)
+
+
+def _study_state(url: str, wait_s: float = 5.0) -> str | None:
+    """Why a database is "not empty" for ``init``: None (a study is in it, as said), or
+
+    ``concurrent`` (its tables had no study, and one appeared within ``wait_s``: another
+    init was writing it) or ``unfinished`` (still no study: an init that did not finish).
+    """
+    import time
+
+    from sqlalchemy import create_engine, inspect, text
+
+    engine = create_engine(url)
+    try:
+        if "studies" not in inspect(engine).get_table_names():
+            return None
+        deadline = time.monotonic() + wait_s
+        first = True
+        while True:
+            with engine.connect() as conn:
+                n = int(conn.execute(text("SELECT COUNT(*) FROM studies")).scalar_one())
+            if n:
+                return None if first else "concurrent"
+            if time.monotonic() > deadline:
+                return "unfinished"
+            first = False
+            time.sleep(0.25)
+    except Exception:  # a database that cannot even be read: not this case
+        return None
+    finally:
+        engine.dispose()

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import typer
 
+from study.cli.common import forward
+
 app = typer.Typer()
 
 _FORWARD = {"allow_extra_args": True, "ignore_unknown_options": True}
@@ -24,7 +26,7 @@ def train_policy(ctx: typer.Context) -> None:
     """
     from study.cli.train_policy import app as command
 
-    command(args=ctx.args, prog_name="study train-policy")
+    forward(command, ctx.args, "study train-policy")
 
 
 @app.command("policy-figures", context_settings=_FORWARD, add_help_option=False)
@@ -35,4 +37,4 @@ def policy_figures(ctx: typer.Context) -> None:
     """
     from study.cli.policy_figures import app as command
 
-    command(args=ctx.args, prog_name="study policy-figures")
+    forward(command, ctx.args, "study policy-figures")

@@ -12,26 +12,40 @@ Example::
 
 from __future__ import annotations
 
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 
 import ngsc
 from ngsc import figures, network
+from study.cli.common import EXIT_BAD_INPUT, fail
 
-app = typer.Typer(add_completion=False, rich_markup_mode=None)
+app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_enable=False)
+
+
+class Phase(StrEnum):
+    """``--phase``: the task's two phases."""
+
+    pick = "pick"
+    place = "place"
 
 
 @app.command()
 def policy_figures(
     out: Annotated[Path, typer.Option("--out", help="Folder for the PNG files.", file_okay=False)],
     env: Annotated[
-        list[str] | None, typer.Option("--env", help="Study environment name (repeat).")
+        list[str] | None,
+        typer.Option(
+            "--env",
+            help="Study environment (repeat): "
+            + ", ".join(sorted(ngsc.STUDY_ENVIRONMENTS))
+            + " (default: all).",
+        ),
     ] = None,
     phase: Annotated[
-        list[str] | None, typer.Option("--phase", help="pick or place (repeat).")
+        list[Phase] | None, typer.Option("--phase", help="pick or place (repeat).")
     ] = None,
     weights: Annotated[
         Path | None,
@@ -47,18 +61,15 @@ def policy_figures(
 
     Example: study policy-figures --env E1 --phase pick --out figures/
     """
-    console = Console(stderr=True, highlight=False, soft_wrap=True)
     names = env or sorted(ngsc.STUDY_ENVIRONMENTS)
-    phases = phase or ["pick", "place"]
+    phases = [p.value for p in phase] if phase else ["pick", "place"]
     unknown = [n for n in names if n not in ngsc.STUDY_ENVIRONMENTS]
-    bad_phases = [p for p in phases if p not in ("pick", "place")]
-    if unknown or bad_phases:
-        what = unknown or bad_phases
-        console.print(
-            f"unknown {'environment' if unknown else 'phase'} {', '.join(what)}; choose from"
-            f" {', '.join(sorted(ngsc.STUDY_ENVIRONMENTS)) if unknown else 'pick, place'}"
+    if unknown:
+        fail(
+            f"unknown environment {', '.join(unknown)}; choose from"
+            f" {', '.join(sorted(ngsc.STUDY_ENVIRONMENTS))}",
+            EXIT_BAD_INPUT,
         )
-        raise typer.Exit(code=2)
     try:
         policy = network.load_policy(weights) if weights else network.load_default_policy()
         out.mkdir(parents=True, exist_ok=True)
@@ -70,5 +81,4 @@ def policy_figures(
                 path = figures.write_policy_figure(out / f"policy_{name}_{ph}.png", fields)
                 typer.echo(str(path))
     except (ngsc.Error, OSError) as e:
-        console.print(f"policy-figures failed: {e}")
-        raise typer.Exit(code=1) from e
+        fail(f"policy-figures failed: {e}")

@@ -3,18 +3,28 @@
 from __future__ import annotations
 
 import re
-import shlex
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 from rich.table import Table
 
 from study import errors
-from study.cli.common import DbOption, fail, make_console, protocol_or_fail
+from study.cli.common import (
+    EXIT_INTERRUPTED,
+    DbOption,
+    command_line,
+    fail,
+    make_console,
+    open_db_or_fail,
+    protocol_or_fail,
+)
 from study.record.database import DEFAULT_DB
 
 app = typer.Typer()
+
+#: ``study run --device`` (`study.runtime.teleop.DEVICES`)
+Device = Literal["joystick", "keyboard", "scripted"]
 
 
 def _window_size(text: str) -> tuple[int, int]:
@@ -67,30 +77,6 @@ def pybullet_log_path(db: str) -> Path:
     return Path("logs") / "pybullet.log"
 
 
-def _command_line(ctx: typer.Context) -> str:
-    """The ``study run`` command that was run, quoted for the shell: what resume hints repeat.
-
-    Every option given, typed or from the environment (``STUDY_DB``,
-    ``STUDY_DEVICE``), is spelled out, and ``--participant`` and ``--db``
-    always, so the line works pasted into another shell.
-    """
-    args = ["study", ctx.info_name or "run"]
-    for param in ctx.command.params:
-        name = param.name
-        if name is None or param.param_type_name != "option" or not param.opts:
-            continue
-        value = ctx.params.get(name)
-        source = ctx.get_parameter_source(name)
-        given = source is not None and source.name not in ("DEFAULT", "DEFAULT_MAP")
-        if (not given and name not in ("participant", "db")) or value is None or value is False:
-            continue
-        if getattr(param, "is_flag", False):
-            args.append(param.opts[0])
-        else:
-            args += [param.opts[0], str(value)]
-    return shlex.join(args)
-
-
 @app.command()
 def run(
     ctx: typer.Context,
@@ -119,7 +105,7 @@ def run(
         typer.Option(help="Treat a trial still marked running by another process as dead."),
     ] = False,
     device: Annotated[
-        str | None,
+        Device | None,
         typer.Option(
             "--device",
             envvar="STUDY_DEVICE",
@@ -168,7 +154,7 @@ def run(
 
     console = make_console()
     terminal = make_console(stderr=True)
-    command = _command_line(ctx)
+    command = command_line(ctx, always=("participant", "db"))
 
     def tell(message: str) -> None:
         terminal.print(message, markup=False)
@@ -178,9 +164,13 @@ def run(
         if runner == "pybullet" and (device or "joystick") != "scripted":
             require_display()  # before the screen is measured (SDL prints its own complaint)
         window_px = _window_size(window) if runner == "pybullet" else None
+    except errors.Error as e:
+        fail(e)
+    url = open_db_or_fail(db, "write")  # the station's checks first: they touch no database
+    try:
         # the file given, or the one the participant was scheduled from, read again
         # now (so an edit is noticed) and compared with the participant's hash
-        source = protocol if protocol is not None else scheduled_protocol_path(db, participant)
+        source = protocol if protocol is not None else scheduled_protocol_path(url, participant)
     except errors.Error as e:
         fail(e)
     pf = protocol_or_fail(Path(source))
@@ -202,7 +192,11 @@ def run(
             " stored with runner 'scripted'"
         )
 
+    interrupted: list[TrialReport] = []
+
     def show(r: TrialReport) -> None:
+        if r.status == "aborted" and "Ctrl-C" in (r.reason or ""):
+            interrupted.append(r)
         kind = "practice" if r.practice else "trial"
         what = r.outcome if r.status == "completed" else r.reason
         attempt = f" attempt {r.attempt}" if r.attempt > 1 else ""
@@ -214,7 +208,7 @@ def run(
 
     try:
         summary = run_participant(
-            db,
+            url,
             participant,
             trial_runner,
             pf,
@@ -226,8 +220,17 @@ def run(
             on_notice=tell,
         )
     except KeyboardInterrupt:
-        tell(f"interrupted: the trial is stored as aborted; resume with `{command}`")
-        raise typer.Exit(code=130) from None
+        left = _abort_left_running(url, participant)
+        if interrupted or left:
+            tell(f"interrupted: the trial is stored as aborted; resume with `{command}`")
+        else:
+            tell(f"interrupted before a trial started, nothing changed; resume with `{command}`")
+        raise typer.Exit(code=EXIT_INTERRUPTED) from None
+    except errors.TrialInProgressError as e:
+        message = str(e)
+        if "--recover" not in message:
+            message += "; wait for it, or if that process is gone pass --recover"
+        fail(errors.TrialInProgressError(message))
     except errors.Error as e:
         fail(e)
     if summary.recovered:
@@ -249,6 +252,51 @@ def run(
         raise typer.Exit(code=1)
 
 
+def _abort_left_running(url: str, code: str) -> int:
+    """After Ctrl-C: store as aborted the attempts this process left ``running``; how many.
+
+    `run_participant` stores the interrupted attempt itself; this is the net
+    for an interrupt at another moment (between marking an attempt running
+    and its runner starting, or while its data were written). Attempts of
+    another live process are left alone.
+    """
+    import os
+    import socket
+
+    from sqlalchemy import select
+    from sqlalchemy.orm import Session
+
+    from study.record import database as storage
+    from study.record.schema import Participant, Trial
+
+    try:
+        engine = storage.open_engine(url)
+    except Exception:
+        return 0
+    try:
+        with Session(engine) as session:
+            row = session.scalars(select(Participant).where(Participant.code == code)).first()
+            if row is None:
+                return 0
+            mine = session.scalars(
+                select(Trial.id).where(
+                    Trial.participant_id == row.id,
+                    Trial.status == "running",
+                    Trial.pid == os.getpid(),
+                    Trial.host == socket.gethostname(),
+                )
+            ).all()
+            participant_id = row.id
+        if not mine:
+            return 0
+        # every running attempt of this participant is this process's (it holds the run)
+        return len(storage.recover_running(engine, participant_id))
+    except Exception:  # the interrupt is what the user sees; the next run recovers the rest
+        return 0
+    finally:
+        engine.dispose()
+
+
 @app.command()
 def status(db: DbOption = DEFAULT_DB) -> None:
     """Show progress per participant, every aborted attempt with its reason, and slow trials.
@@ -262,9 +310,17 @@ def status(db: DbOption = DEFAULT_DB) -> None:
     """
     from study.runtime.session import study_status
 
+    url = open_db_or_fail(db, "read")
     try:
-        st = study_status(db)
+        st = study_status(url)
     except errors.Error as e:
+        if "holds no study" in str(e):  # the tables, no study: an init that did not finish
+            fail(
+                errors.StorageError(
+                    f"database {db} holds an unfinished `study init` (its tables, but no study:"
+                    " the init was interrupted or failed); delete it and run init again"
+                )
+            )
         fail(e)
     console = make_console()
     console.print(f"study {st.study_name} (protocol hash {st.protocol_hash[:12]})", markup=False)
@@ -272,6 +328,7 @@ def status(db: DbOption = DEFAULT_DB) -> None:
         "participant", "practice", "trials", "aborted", "running", "slow", "next", "protocol"
     )
     for p in st.participants:
+        current = p.current_protocol_hash or p.protocol_hash
         table.add_row(
             p.code,
             f"{p.practice_completed}/{p.practice_scheduled}",
@@ -280,9 +337,21 @@ def status(db: DbOption = DEFAULT_DB) -> None:
             str(p.running),
             str(p.slow_trials),
             "done" if p.next_index is None else str(p.next_index),
-            "same" if p.protocol_hash == st.protocol_hash else f"changed {p.protocol_hash[:12]}",
+            "initial" if current == st.protocol_hash else f"changed {current[:12]}",
         )
     console.print(table)
+    if len(st.protocols) > 1:
+        # who runs (and ran) under which version of the protocol
+        console.print(f"protocol versions ({len(st.protocols)}):")
+        for v in st.protocols:
+            first = v.hash == st.protocol_hash
+            console.print(
+                f"  {v.hash[:12]} {v.name} {v.version}{' (initial)' if first else ''}:"
+                f" runs now {', '.join(v.current) or 'none'}; ran {', '.join(v.ran) or 'none'}",
+                markup=False,
+            )
+            if v.changes:
+                console.print(f"    changes: {'; '.join(v.changes)}", markup=False)
     if st.slow:
         console.print(
             f"slow trials ({len(st.slow)}; the loop ran under 90 % of the protocol's rate over"

@@ -9,7 +9,16 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
 from study import errors
-from study.cli.common import ProtocolOption, fail, make_console, protocol_or_fail
+from study.cli.common import (
+    EXIT_INTERRUPTED,
+    ProtocolOption,
+    command_line,
+    fail,
+    make_console,
+    open_db_or_fail,
+    output_dir_or_fail,
+    protocol_or_fail,
+)
 from study.config.protocol import DEFAULT_PROTOCOL
 
 app = typer.Typer()
@@ -17,6 +26,7 @@ app = typer.Typer()
 
 @app.command("dry-run")
 def dry_run(
+    ctx: typer.Context,
     protocol: ProtocolOption = DEFAULT_PROTOCOL,
     out: Annotated[
         Path,
@@ -60,6 +70,18 @@ def dry_run(
     from study.runtime.dryrun import safety_summary
 
     pf = protocol_or_fail(protocol)
+    output_dir_or_fail(out, "--out")
+    target = db if db is not None else str(out / "study.db")
+    url = open_db_or_fail(target, "write" if _exists(target) else "create")
+    busy = _in_use_by(url)
+    if busy:
+        fail(
+            errors.DryRunError(
+                f"{target} is in use: {busy}; wait for it to finish or stop it, then run this"
+                " again to resume"
+            )
+        )
+    command = command_line(ctx)
     console = make_console()
     progress = Progress(
         TextColumn("trials"), BarColumn(), MofNCompleteColumn(), console=make_console(stderr=True)
@@ -74,15 +96,20 @@ def dry_run(
             result = run_dry(
                 pf,
                 out,
-                db=db,
+                db=url if db is not None else None,
                 participants=participants,
                 sets=sets,
                 workers=workers,
                 allow_unbalanced=allow_unbalanced,
                 analyze=analysis,
                 progress=tick,
-                echo=lambda msg: progress.console.print(msg, markup=False),
+                echo=lambda msg: progress.console.print(_dry_run_hint(msg), markup=False),
             )
+    except KeyboardInterrupt:
+        make_console(stderr=True).print(
+            f"interrupted: nothing is left running; resume with `{command}`", markup=False
+        )
+        raise typer.Exit(code=EXIT_INTERRUPTED) from None
     except errors.Error as e:
         fail(e)
     failed = [r for r in result.participants if r.error]
@@ -101,3 +128,57 @@ def dry_run(
         console.print(f"report: {result.report.report_path}", markup=False)
     if failed:
         raise typer.Exit(code=1)
+
+
+def _exists(db: str) -> bool:
+    """Whether ``db`` is a SQLite file that exists (a URL counts as existing: it is resumed)."""
+    if "://" in db:
+        return not db.startswith("sqlite:///") or Path(db.removeprefix("sqlite:///")).exists()
+    return Path(db).exists()
+
+
+def _in_use_by(url: str) -> str | None:
+    """Which live process of this computer runs trials in the database (another dry-run)."""
+    import os
+    import socket
+
+    from sqlalchemy import create_engine, inspect, text
+
+    from study.record.database import pid_alive
+
+    if _sqlite_missing(url):
+        return None
+    engine = create_engine(url)
+    try:
+        if "trials" not in inspect(engine).get_table_names():
+            return None
+        with engine.connect() as conn:
+            rows = conn.execute(
+                text("SELECT DISTINCT pid, host FROM trials WHERE status = 'running'")
+            ).all()
+    except Exception:  # the dry-run itself says what is wrong with the database
+        return None
+    finally:
+        engine.dispose()
+    here = socket.gethostname()
+    for pid, host in rows:
+        if host == here and pid is not None and pid != os.getpid() and pid_alive(int(pid)):
+            return f"process {pid} (another dry-run or `study run`) is running its trials"
+    return None
+
+
+def _sqlite_missing(url: str) -> bool:
+    prefix = "sqlite:///"
+    return url.startswith(prefix) and not Path(url.removeprefix(prefix)).exists()
+
+
+def _dry_run_hint(message: str) -> str:
+    """A message of the dry-run's workers with the hints a dry-run's user can follow.
+
+    `study.record.database.recover_running` ends its refusal with ``study
+    run``'s hint (``pass --recover``); the dry-run has no such option.
+    """
+    return message.replace(
+        "pass --recover to store it as aborted",
+        "stop that process (another dry-run or `study run` on this database) and resume",
+    )

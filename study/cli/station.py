@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
 from study import errors
-from study.cli.common import fail, make_console, protocol_or_fail
+from study.cli.common import fail, make_console, output_file_or_fail, protocol_or_fail
 from study.config.protocol import DEFAULT_PROTOCOL
 
 app = typer.Typer()
@@ -37,7 +37,7 @@ def _window(text: str) -> tuple[int, int]:
 @app.command("check-station")
 def check_station(
     device: Annotated[
-        str,
+        Literal["joystick", "keyboard"],  # study.runtime.station.STATION_DEVICES
         typer.Option(
             "--device",
             envvar="STUDY_DEVICE",
@@ -79,15 +79,11 @@ def check_station(
 
     Example: study check-station --device keyboard --window 1280x800 --seconds 10
     """
-    from study.runtime.station import STATION_DEVICES
     from study.runtime.station import check_station as run_check
 
-    if device not in STATION_DEVICES:
-        raise typer.BadParameter(
-            f"must be one of {', '.join(STATION_DEVICES)}, got {device!r}", param_hint="--device"
-        )
     size = _window(window)
     pf = protocol_or_fail(protocol)
+    output_file_or_fail(log, "--log")
     console = make_console()
     stderr = make_console(stderr=True)
     console.print(

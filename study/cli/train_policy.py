@@ -50,8 +50,9 @@ from rich.progress import (
 
 import ngsc
 from ngsc import ioc, network, trajopt
+from study.cli.common import fail
 
-app = typer.Typer(add_completion=False, rich_markup_mode=None)
+app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_enable=False)
 
 
 @dataclass(frozen=True)
@@ -239,8 +240,7 @@ def train_policy(
             result = train_policy_weights(seed, params, progress)
         size = write_weights(out, result)
     except (ngsc.Error, OSError) as e:
-        console.print(f"train-policy failed: {e}")
-        raise typer.Exit(code=1) from e
+        fail(f"train-policy failed: {e}")
     losses = ", ".join(f"{k} {v:.6f}" for k, v in result.metadata["final_losses"].items())
     typer.echo(
         f"wrote {out} ({size / 1e6:.2f} MB): {result.metadata['n_demonstrations']} demonstrations,"

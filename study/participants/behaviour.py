@@ -197,11 +197,15 @@ def _detour_length(
 
 
 class SimulatedParticipant:
-    """A simulated person at the joystick (module docstring); one instance per participant.
+    """A simulated person at the joystick (module docstring).
 
     ``rng`` drives every random choice; the same traits, seed and views give
-    the same inputs. ``rate_hz`` is the control rate `act` is called at: it
-    sets the time step of the stick's lag and noise. ``workspace`` is the
+    the same inputs. `reset` starts each trial, but the stream of ``rng``
+    goes on across trials: for trials that do not depend on the ones before
+    them (or on how often one was re-run), make one per trial with a seed of
+    the trial's own, as the dry-run does (`study.runtime.dryrun.trial_noise_seed`).
+    ``rate_hz`` is the control rate `act` is called at: it sets the time
+    step of the stick's lag and noise. ``workspace`` is the
     task's (`ngsc.task.TaskRules.workspace`): the table it plans its way
     around the pole on.
     """

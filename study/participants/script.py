@@ -15,9 +15,11 @@ class ParticipantScript:
     lets the participant act, and maps its raw axes through the joystick's
     own `study.devices.mapping.map_axes`; the trigger becomes the grasp edge. The
     first call of a script resets the participant, so make one script per
-    trial (``PyBulletRunner.script_factory``) and keep one
-    `SimulatedParticipant` per participant across its trials::
+    trial (``PyBulletRunner.script_factory``), each with a `SimulatedParticipant`
+    seeded by the trial (its noise then depends on the trial alone, not on the
+    trials or attempts before it; `study.runtime.dryrun.trial_noise_seed`)::
 
+        rng = np.random.default_rng([seed, participant_number, spec.schedule_index, 1])
         person = SimulatedParticipant(traits, rng, spec.control_rate_hz)
         device = ScriptedDevice(ParticipantScript(person, spec.joystick))
     """

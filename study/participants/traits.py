@@ -2,7 +2,10 @@
 
 Traits vary between participants: `PopulationSpec` gives, per trait, a
 truncated normal or log-normal (mean, sd, [min, max]); `PopulationSpec.sample`
-draws one `ParticipantTraits`. What each trait does is in
+draws one `ParticipantTraits`. Every number is finite and within the
+trait's valid range (`_TRAIT_RANGES`): the bounds of a distribution lie
+within it (so its mean does), its sd is at most the range's width, and a
+log-normal's sd at most `MAX_LOGNORMAL_CV` times its mean. What each trait does is in
 `study.participants.behaviour`; the protocol's ``[simulation.population]``
 table describes a population (`PopulationSpec.from_mapping`).
 """
@@ -128,6 +131,11 @@ class TraitDistribution:
             )
         if self.distribution == "lognormal" and self.mean <= 0:
             raise ParticipantConfigError(f"a lognormal needs mean > 0, got {self.mean}")
+        if self.distribution == "lognormal" and self.sd > MAX_LOGNORMAL_CV * self.mean:
+            raise ParticipantConfigError(
+                f"a lognormal's sd must be at most {MAX_LOGNORMAL_CV:g} times its mean"
+                f" ({MAX_LOGNORMAL_CV * self.mean:g}), got {self.sd}"
+            )
 
     def sample(self, rng: np.random.Generator) -> float:
         """One draw within [min, max]."""
@@ -147,6 +155,9 @@ class TraitDistribution:
 
 
 _MAX_REDRAWS = 1000
+#: the largest coefficient of variation (sd / mean) of a lognormal trait: its log's
+#: sd is then 2.1, and a larger one overflows on the way to it
+MAX_LOGNORMAL_CV = 10.0
 
 
 def _d(mean: float, sd: float, lo: float, hi: float, distribution: Distribution = "normal") -> Any:
@@ -226,6 +237,13 @@ class PopulationSpec:
                 raise ParticipantConfigError(
                     f"{name}: bounds [{dist.min}, {dist.max}] must lie within [{lo}, {hi}]"
                 )
+            # A spread wider than the trait's whole valid range says nothing a
+            # uniform draw over the bounds would not; it is a typo, not a population.
+            if dist.sd > hi - lo:
+                raise ParticipantConfigError(
+                    f"{name}: sd must be in [0, {hi - lo:g}] (the width of the trait's valid"
+                    f" range [{lo}, {hi}]), got {dist.sd}"
+                )
 
     def sample(self, rng: np.random.Generator) -> ParticipantTraits:
         """One participant's traits, every trait drawn independently from ``rng`` in field order."""
@@ -259,8 +277,9 @@ class PopulationSpec:
             base = asdict(getattr(default, name))
             for key in entry:
                 if key not in base:
+                    shown = key if str(key).isidentifier() else repr(key)  # no escape codes
                     raise ParticipantConfigError(
-                        f"{name}.{key}: unknown key; use mean, sd, min, max, distribution"
+                        f"{name}.{shown}: unknown key; use mean, sd, min, max, distribution"
                     )
             try:
                 changes[name] = TraitDistribution(**{**base, **dict(entry)})

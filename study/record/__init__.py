@@ -5,7 +5,11 @@
   so `analysis` can read it);
 - `database`: opening, the schema check, the writes of a study's life cycle;
 - `recorder`: `TrialRecorder`, an attempt's buffer, and `TrialOutcome`;
-- `export`: every table as CSV and Parquet.
+- `export`: every table as CSV and Parquet;
+- `verify`: `verify_database`, the content hashes and triggers checked
+  (missing, changed or orphaned data), behind `study verify`;
+- `rescue`: `import_rescue_file`, a trial whose final write failed brought
+  back from its rescue file, behind `study recover-unsaved`.
 
 May import: `ngsc`, `study.errors` (and `study.__version__`, written into
 a new database).

@@ -6,6 +6,13 @@ Rows stream in chunks, so a full study (about 1.5 million samples) never
 sits in memory at once; Parquet columns get their types from the declared
 schema (`study.record.schema`), not from the first chunk.
 
+The files are written into a temporary folder beside ``out_dir`` and swapped
+in when every table is written: an export that fails or is interrupted
+leaves ``out_dir`` as it was, and one that succeeds leaves only its own
+files (none of an earlier export). A folder that is not empty is replaced
+only with ``force`` and only if it holds nothing but an earlier export's
+files (`export_file_names`).
+
 Example::
 
     from study.record.export import export_database
@@ -17,6 +24,7 @@ from __future__ import annotations
 import csv
 import datetime as dt
 import os
+import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from sqlalchemy import Boolean, DateTime, Float, Integer, Table, func, select
 
+from study.errors import OutputPathError, OutputWriteError
 from study.record import database as storage
 from study.record import schema as db_schema
 
@@ -75,68 +84,141 @@ def _csv_value(v: Any) -> Any:
     return v
 
 
+def export_file_names() -> frozenset[str]:
+    """Every file name an export writes (``trials.csv``, ``trials.parquet``, ...)."""
+    return frozenset(f"{t}.{f}" for t in EXPORT_TABLES for f in FORMATS)
+
+
+def check_out_dir(out_dir: str | os.PathLike[str], *, force: bool = False) -> None:
+    """Raise unless ``out_dir`` may receive an export (see the module docstring)."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise OutputPathError(f"--out {out} is a file; give a folder")
+    parent = out.absolute().parent
+    if not parent.is_dir():
+        raise OutputPathError(f"--out {out}: the folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputWriteError(
+            f"--out {out}: its folder {parent} is not writable (the export is written beside"
+            " it first, then moved in place)"
+        )
+    if not out.is_dir():
+        return
+    present = sorted(p.name for p in out.iterdir())
+    if not present:
+        return
+    if not force:
+        raise OutputWriteError(
+            f"--out {out} is not empty ({len(present)} entries, e.g. {present[0]}); pass"
+            " --force to replace an earlier export there, or give a new folder"
+        )
+    foreign = [name for name in present if name not in export_file_names()]
+    if foreign:
+        raise OutputWriteError(
+            f"--out {out} holds files that are not an export ({', '.join(foreign[:3])}"
+            f"{' ...' if len(foreign) > 3 else ''}); --force replaces only an earlier export:"
+            " give a new or empty folder"
+        )
+
+
 def export_database(
     db: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
     *,
     formats: Sequence[str] = FORMATS,
     progress: Callable[[str, int, int], None] | None = None,
+    force: bool = False,
 ) -> list[ExportedTable]:
     """Write every table of the study database ``db`` into ``out_dir`` in ``formats``.
 
-    ``progress(table, rows_done, rows_total)`` is called after each chunk.
+    ``progress(table, rows_done, rows_total)`` is called after each chunk. A
+    non-empty ``out_dir`` raises `OutputWriteError` unless ``force`` (and it
+    holds only an earlier export); the returned paths are in ``out_dir``.
     """
     for f in formats:
         if f not in FORMATS:
             raise ValueError(f"export format must be csv or parquet, got {f!r}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    check_out_dir(out, force=force)
     engine = storage.open_engine(db)
-    results = []
+    tmp = out.absolute().parent / f".{out.name}.export-{os.getpid()}.tmp"
     try:
-        with engine.connect() as conn:
-            for name in EXPORT_TABLES:
-                table: Table = db_schema.Base.metadata.tables[name]
-                total = conn.execute(select(func.count()).select_from(table)).scalar_one()
-                order = list(table.primary_key.columns) or list(table.columns)
-                columns = [c.name for c in table.columns]
-                arrow_schema = pa.schema([pa.field(c.name, _arrow_type(c)) for c in table.columns])
-                paths: list[Path] = []
-                csv_file = None
-                writer = None
-                parquet = None
-                try:
-                    if "csv" in formats:
-                        paths.append(out / f"{name}.csv")
-                        csv_file = paths[-1].open("w", newline="", encoding="utf-8")
-                        writer = csv.writer(csv_file, lineterminator="\n")
-                        writer.writerow(columns)
-                    if "parquet" in formats:
-                        paths.append(out / f"{name}.parquet")
-                        parquet = pq.ParquetWriter(paths[-1], arrow_schema)
-                    done = 0
-                    result = conn.execution_options(yield_per=CHUNK_ROWS).execute(
-                        select(table).order_by(*order)
-                    )
-                    for chunk in result.partitions():
-                        if writer is not None:
-                            writer.writerows([_csv_value(v) for v in row] for row in chunk)
-                        if parquet is not None:
-                            arrays = {c: [row[i] for row in chunk] for i, c in enumerate(columns)}
-                            parquet.write_table(pa.Table.from_pydict(arrays, schema=arrow_schema))
-                        done += len(chunk)
-                        if progress is not None:
-                            progress(name, done, total)
-                    if parquet is not None and done == 0:
-                        parquet.write_table(arrow_schema.empty_table())
-                    if progress is not None and done == 0:
-                        progress(name, 0, 0)
-                finally:
-                    if csv_file is not None:
-                        csv_file.close()
-                    if parquet is not None:
-                        parquet.close()
-                results.append(ExportedTable(name, done, tuple(paths)))
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        results = _write_tables(engine, tmp, formats, progress)
+        _swap_in(tmp, out)
+    except OSError as e:
+        raise OutputWriteError(f"cannot write the export to {out}: {e.strerror or e}") from e
     finally:
         engine.dispose()
+        shutil.rmtree(tmp, ignore_errors=True)
+    return [ExportedTable(r.table, r.rows, tuple(out / p.name for p in r.paths)) for r in results]
+
+
+def _swap_in(tmp: Path, out: Path) -> None:
+    """Put the finished export ``tmp`` where ``out`` is, the earlier one removed."""
+    if not out.exists():
+        tmp.rename(out)
+        return
+    old = out.absolute().parent / f".{out.name}.old-{os.getpid()}"
+    shutil.rmtree(old, ignore_errors=True)
+    out.rename(old)
+    try:
+        tmp.rename(out)
+    except OSError:
+        old.rename(out)  # put the earlier export back
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _write_tables(
+    engine: Any,
+    out: Path,
+    formats: Sequence[str],
+    progress: Callable[[str, int, int], None] | None,
+) -> list[ExportedTable]:
+    results = []
+    with engine.connect() as conn:
+        for name in EXPORT_TABLES:
+            table: Table = db_schema.Base.metadata.tables[name]
+            total = conn.execute(select(func.count()).select_from(table)).scalar_one()
+            order = list(table.primary_key.columns) or list(table.columns)
+            columns = [c.name for c in table.columns]
+            arrow_schema = pa.schema([pa.field(c.name, _arrow_type(c)) for c in table.columns])
+            paths: list[Path] = []
+            csv_file = None
+            writer = None
+            parquet = None
+            try:
+                if "csv" in formats:
+                    paths.append(out / f"{name}.csv")
+                    csv_file = paths[-1].open("w", newline="", encoding="utf-8")
+                    writer = csv.writer(csv_file, lineterminator="\n")
+                    writer.writerow(columns)
+                if "parquet" in formats:
+                    paths.append(out / f"{name}.parquet")
+                    parquet = pq.ParquetWriter(paths[-1], arrow_schema)
+                done = 0
+                result = conn.execution_options(yield_per=CHUNK_ROWS).execute(
+                    select(table).order_by(*order)
+                )
+                for chunk in result.partitions():
+                    if writer is not None:
+                        writer.writerows([_csv_value(v) for v in row] for row in chunk)
+                    if parquet is not None:
+                        arrays = {c: [row[i] for row in chunk] for i, c in enumerate(columns)}
+                        parquet.write_table(pa.Table.from_pydict(arrays, schema=arrow_schema))
+                    done += len(chunk)
+                    if progress is not None:
+                        progress(name, done, total)
+                if parquet is not None and done == 0:
+                    parquet.write_table(arrow_schema.empty_table())
+                if progress is not None and done == 0:
+                    progress(name, 0, 0)
+            finally:
+                if csv_file is not None:
+                    csv_file.close()
+                if parquet is not None:
+                    parquet.close()
+            results.append(ExportedTable(name, done, tuple(paths)))
     return results

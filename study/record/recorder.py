@@ -5,13 +5,19 @@ once per control step and `TrialRecorder.event` for grasps, releases,
 pauses and disconnects; the session calls `TrialRecorder.finish` with the
 `TrialOutcome`, or `TrialRecorder.abort` with a reason. Either writes the
 buffer and the attempt's final state in one transaction
-(`study.record.database.write_attempt`); if that fails, the buffer is saved
-as JSON first, so nothing recorded is lost.
+(`study.record.database.write_attempt`). If that fails (disk full, the
+database gone), nothing recorded is lost and the database says so: the
+buffer is saved as a JSON rescue file (`study.record.rescue`), the attempt
+is stored as ``aborted`` with the reason and the file's path
+(``trials.rescue_path``; a short transaction of its own, retried once on a
+fresh connection), and `UnsavedTrialError` says where the data is and how
+to import it (``study recover-unsaved FILE --db DB``) before the trial runs
+again. If even the short transaction fails, the message says that the
+attempt is still ``running``.
 """
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import math
 import operator
@@ -24,8 +30,8 @@ from typing import Any, Literal
 import numpy as np
 
 import ngsc
-from study.errors import StorageError
-from study.record import database
+from study.errors import StorageError, UnsavedTrialError
+from study.record import database, rescue
 from study.record.schema import EVENT_KINDS, OUTCOMES, PHASES, SAMPLE_COLUMN_NAMES, utcnow
 
 Outcome = Literal["success", "timeout"]
@@ -287,29 +293,110 @@ class TrialRecorder:
     def _write(self, final: dict[str, Any]) -> int | None:
         if self.closed:
             raise StorageError(f"trial {self.trial_id}: the attempt was already written")
+        try:  # read first: if the write fails, the rescue file still says which trial it is
+            identity = database.trial_identity(self.engine, self.trial_id)
+        except Exception:
+            identity = None
         try:
             new_id = database.write_attempt(
                 self.engine, self.trial_id, samples=self.samples, events=self.events, final=final
             )
         except Exception as e:
-            path = self._rescue(final)
-            cause = getattr(e, "orig", None) or e  # the driver's error, not the SQL and rows
-            what = " ".join(f"{type(cause).__name__}: {cause}".split())
-            raise StorageError(
-                f"trial {self.trial_id} could not be written ({what}); its data is saved in {path}"
-            ) from e
+            self.closed = True  # the data is in the rescue file (or lost): never written twice
+            raise self._unsaved(final, identity, _what(e)) from e
         self.closed = True
         return new_id
 
-    def _rescue(self, final: Mapping[str, Any]) -> Path:
-        self.rescue_dir.mkdir(parents=True, exist_ok=True)
-        stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
-        path = self.rescue_dir / f"trial-{self.trial_id}-{stamp}.json"
-        payload = {
-            "trial_id": self.trial_id,
-            "final": final,
-            "samples": self.sample_dicts(),
-            "events": self.events,
-        }
-        path.write_text(json.dumps(payload, default=str))
-        return path
+    def _unsaved(
+        self, final: Mapping[str, Any], identity: Mapping[str, Any] | None, what: str
+    ) -> UnsavedTrialError:
+        """Rescue the buffer, store the attempt as aborted, and the error that says so."""
+        label = f"trial {self.trial_id}"
+        if identity is not None:
+            label += (
+                f" ({identity['participant']} #{identity['schedule_index']}"
+                f" attempt {identity['attempt']})"
+            )
+        db = self._db_argument()
+        path: Path | None = None
+        try:
+            path = rescue.write_rescue_file(
+                self.rescue_dir,
+                self.trial_id,
+                identity=identity,
+                final=final,
+                samples=self.sample_dicts(),
+                events=self.events,
+                error=what,
+                database_argument=db,
+            )
+        except Exception as e:
+            saved = f"its rescue file could not be saved either ({_what(e)}): its data is lost"
+        else:
+            saved = f"its data is saved in {path}"
+        completed = final["status"] == "completed"
+        reason = f"not stored: {what}; " + (
+            f"its data is in rescue file {path}" if path else "its rescue file failed too"
+        )
+        if not completed:
+            reason = f"{final.get('reason')}; {reason}"
+        marked = self._mark_unsaved(reason, path)
+        importable = completed and path is not None
+        command = f"study recover-unsaved {path}" + (f" --db {db}" if db else "")
+        if marked is None:
+            state = "the attempt is stored as aborted and runs again on resume"
+            if importable:
+                state += f"; to keep it instead, import it first: {command}"
+        else:
+            now = self._status()
+            state = f"storing the attempt as aborted failed too ({marked}), so it is " + (
+                "still running" if now in (None, "running") else f"{now} (another process's doing)"
+            )
+            if importable and now in (None, "running"):
+                state += f"; import the file before the participant resumes: {command}"
+        return UnsavedTrialError(
+            f"{label} could not be written ({what}); {saved}; {state}",
+            rescue_path=None if path is None else str(path),
+            marked_aborted=marked is None,
+        )
+
+    def _mark_unsaved(self, reason: str, path: Path | None) -> str | None:
+        """Store the attempt as aborted (again on a fresh engine if need be); None, or why not."""
+        error = "no database"
+        for fresh in (False, True):
+            engine = self.engine
+            try:
+                if fresh:
+                    engine = database.make_engine(self.engine.url.render_as_string(False))
+                database.mark_unsaved(
+                    engine,
+                    self.trial_id,
+                    reason=reason,
+                    rescue_path=None if path is None else str(path),
+                )
+                return None
+            except Exception as e:
+                error = _what(e)
+            finally:
+                if fresh and engine is not self.engine:
+                    engine.dispose()
+        return error
+
+    def _status(self) -> str | None:
+        try:
+            identity = database.trial_identity(self.engine, self.trial_id)
+        except Exception:
+            return None
+        return None if identity is None else str(identity["status"])
+
+    def _db_argument(self) -> str | None:
+        try:
+            return database.db_argument(self.engine)
+        except Exception:
+            return None
+
+
+def _what(e: BaseException) -> str:
+    """An error in one line: the driver's error, not the SQL and rows."""
+    cause = getattr(e, "orig", None) or e
+    return " ".join(f"{type(cause).__name__}: {cause}".split())

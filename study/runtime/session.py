@@ -12,10 +12,37 @@ Example::
     pf = load_protocol(DEFAULT_PROTOCOL)
     init_study("study.db", pf)
     run_participant("study.db", "P01", ScriptedRunner(), pf)   # synthetic trials, tests only
+
+**Protocol changes mid-study** (the list of what may change and why is
+`study.config.protocol`'s docstring, the fields `CHANGEABLE_FIELDS`). A
+participant runs under the protocol it was scheduled under until a change
+is accepted for it; from then on under the protocol its latest attempt ran
+under (its *current* protocol; `study run` without ``--protocol`` reads
+that one's file again, `current_protocol_path`). `check_protocol` decides,
+before anything is marked running:
+
+- the file's hash is the current protocol's: it runs (the environments it
+  builds are still compared with those stored for that protocol, so a
+  changed built-in environment of `ngsc`, which the hash does not cover,
+  is refused too);
+- it differs, and changes a field that may not change (compared with the
+  protocol the participant was scheduled under, so changes cannot add up
+  step by step): refused with every such field, old and new value,
+  `ProtocolChangeRefusedError`, with or without ``--accept-protocol-change``;
+- it differs only in fields that may change: refused with the list unless
+  ``accept_protocol_change``; accepted, the new protocol's text, hash and
+  source are stored (``protocols``), its environments too
+  (`study.record.database.store_environments`), and the trials that follow
+  run under it entirely: the timeout, the joystick's mapping, everything
+  `_spec` builds, and each attempt stores the hash it ran under
+  (``trials.protocol_hash``). `study_status` says which participants ran
+  under which version (`StudyStatus.protocols`,
+  `ParticipantStatus.current_protocol_hash`).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import traceback
@@ -25,12 +52,14 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine, func, insert, select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from study.config.protocol import ProtocolFile
+from study.config.protocol import CHANGEABLE_FIELDS, ProtocolFile, differences, protocol_changes
 from study.design.schedule import Schedule, build_schedule
 from study.errors import (
     ParticipantIdError,
+    ProtocolChangeRefusedError,
     ProtocolMismatchError,
     SimulatedInputError,
     StorageError,
@@ -40,7 +69,6 @@ from study.record import database as storage
 from study.record.recorder import TrialOutcome, TrialRecorder
 from study.record.schema import (
     PARTICIPANT_CODE_PATTERN,
-    EnvironmentRecord,
     Participant,
     ProtocolRecord,
     Study,
@@ -105,13 +133,8 @@ def init_study(
             session.add(study)
             session.flush()
             session.add(_protocol_record(pf, study.id))
-            for name, env in pf.environments.items():
-                session.add(
-                    EnvironmentRecord(
-                        study_id=study.id, name=name, spec=storage.environment_json(env)
-                    )
-                )
             session.flush()
+            storage.store_environments(session, study, pf.hash, pf.environments)
             n_trials = 0
             for plan in schedule.plans:
                 participant = Participant(
@@ -162,21 +185,103 @@ def _protocol_record(pf: ProtocolFile, study_id: int) -> ProtocolRecord:
     )
 
 
+def current_protocol_hash(session: Session, participant: Participant) -> str:
+    """The protocol ``participant`` runs under now: its latest attempt's, else its scheduled one.
+
+    The latest attempt is the last one started (``trials.started_at``); a
+    planned attempt has no protocol yet.
+    """
+    latest = session.scalar(
+        select(Trial.protocol_hash)
+        .where(Trial.participant_id == participant.id, Trial.protocol_hash.is_not(None))
+        .order_by(Trial.started_at.desc(), Trial.id.desc())
+        .limit(1)
+    )
+    return latest or participant.protocol_hash
+
+
+def _record(session: Session, protocol_hash: str, code: str) -> ProtocolRecord:
+    record = session.get(ProtocolRecord, protocol_hash)
+    if record is None:
+        raise StorageError(f"protocol {protocol_hash[:12]} of {code} is missing")
+    return record
+
+
 def scheduled_protocol_path(db: str | os.PathLike[str], code: str) -> str:
-    """Where the protocol ``code`` was scheduled under was read from (to read it again)."""
+    """Where the protocol ``code`` runs under now was read from (to read it again on resume).
+
+    That is the protocol it was scheduled under until a change was accepted
+    for it (`check_protocol`), then the one its latest attempt ran under
+    (`current_protocol_hash`), so a resume goes on under the accepted version.
+    """
     validate_participant_code(code)
     engine = storage.open_engine(db)
     try:
         with Session(engine) as session:
             participant = storage.get_participant(session, code)
-            record = session.get(ProtocolRecord, participant.protocol_hash)
-            if record is None:
-                raise StorageError(
-                    f"protocol {participant.protocol_hash[:12]} of {participant.code} is missing"
-                )
-            return record.source_path
+            return _record(session, current_protocol_hash(session, participant), code).source_path
     finally:
         engine.dispose()
+
+
+#: the same function under the name that says what it returns since protocol changes took effect
+current_protocol_path = scheduled_protocol_path
+
+
+def _short_list(items: list[str], limit: int = 8) -> str:
+    more = len(items) - limit
+    return "; ".join(items[:limit]) + (f"; and {more} more" if more > 0 else "")
+
+
+def _environment_problems(
+    session: Session,
+    study: Study,
+    protocol_hash: str,
+    pf: ProtocolFile,
+    skip: frozenset[str] = frozenset(),
+) -> list[str]:
+    """How the environments ``pf`` builds differ from those stored for ``protocol_hash``."""
+    stored = storage.environment_specs(session, study, protocol_hash)
+    problems = []
+    for name, env in pf.environments.items():
+        if name not in stored or name in skip:
+            continue  # a design change, or an inline environment: refused as such
+        now = json.loads(storage.environment_json(env))
+        for path, old, new in differences(stored[name], now):
+            problems.append(f"environment {name}: {path}: {old!r} -> {new!r}")
+    return problems
+
+
+def _record_environments(session: Session, study: Study, pf: ProtocolFile) -> None:
+    """Store the environments of the accepted protocol ``pf`` under its hash (idempotent).
+
+    `study.record.database.store_environments` owns the table. The geometry
+    equals the scheduled protocol's (a change of it is refused); storing it
+    per version keeps every trial's environment found by its own
+    ``trials.protocol_hash``.
+    """
+    storage.store_environments(session, study, pf.hash, pf.environments)
+
+
+def _store_protocol(session: Session, study: Study, pf: ProtocolFile) -> None:
+    """Record ``pf`` and its environments for ``study`` and commit; idempotent.
+
+    Another station accepting the same protocol at the same moment makes
+    the insert fail on the primary key; then its rows are there, and the
+    second pass finds them.
+    """
+    for last in (False, True):
+        try:
+            if session.get(ProtocolRecord, pf.hash) is None:
+                session.add(_protocol_record(pf, study.id))
+                session.flush()
+            _record_environments(session, study, pf)
+            session.commit()
+            return
+        except IntegrityError:
+            session.rollback()
+            if last:
+                raise
 
 
 def check_protocol(
@@ -184,31 +289,63 @@ def check_protocol(
     participant: Participant,
     pf: ProtocolFile,
     accept_protocol_change: bool,
-) -> None:
-    """Refuse to run ``participant`` under ``pf`` if it is not the protocol it was scheduled under.
+) -> list[str]:
+    """Refuse to run ``participant`` under ``pf`` unless it is, or may become, its protocol.
 
-    A different hash raises `ProtocolMismatchError` unless
-    ``accept_protocol_change``, in which case the new protocol is recorded
-    and every attempt stores the hash it ran under.
+    The policy is the module docstring's. Returns the accepted changes
+    (``timing.trial_timeout_s: 60.0 -> 90.0``) when ``pf`` became the
+    participant's protocol now, else an empty list. Raises
+    `ProtocolChangeRefusedError` for a change of a field that may not
+    change, `ProtocolMismatchError` for an allowed one without
+    ``accept_protocol_change`` or for environments that differ from the
+    stored ones. An accepted protocol is recorded (text, hash, source,
+    environments) and committed before anything runs.
     """
-    record = session.get(ProtocolRecord, participant.protocol_hash)
-    if record is None:
-        raise StorageError(
-            f"protocol {participant.protocol_hash[:12]} of {participant.code} is missing"
+    code = participant.code
+    scheduled = _record(session, participant.protocol_hash, code)
+    current_hash = current_protocol_hash(session, participant)
+    current = _record(session, current_hash, code)
+    study = storage.get_study(session)
+    if pf.hash != current_hash:
+        old_tables = json.loads(scheduled.canonical_json)
+        disallowed, _ = protocol_changes(old_tables, json.loads(pf.canonical_json))
+        inline = {e.name for e in pf.protocol.environments}
+        inline |= {e.get("name") for e in old_tables.get("environments", [])}
+        disallowed += _environment_problems(
+            session, study, scheduled.hash, pf, skip=frozenset(n for n in inline if n)
         )
-    if pf.hash != participant.protocol_hash:
+        if disallowed:
+            raise ProtocolChangeRefusedError(
+                f"{code} was scheduled under protocol {scheduled.name} {scheduled.version}"
+                f" (hash {scheduled.hash[:12]}); {pf.source_path} ({pf.protocol.name}"
+                f" {pf.protocol.version}, hash {pf.short_hash}) changes what may not change"
+                f" mid-study: {_short_list(disallowed)}. Only {', '.join(CHANGEABLE_FIELDS)}"
+                " may change, even with --accept-protocol-change; restore the rest, or start a"
+                " new study (a new database) for a new arm"
+            )
+        _, changes = protocol_changes(
+            json.loads(current.canonical_json), json.loads(pf.canonical_json)
+        )
         if not accept_protocol_change:
             raise ProtocolMismatchError(
-                f"{participant.code} was scheduled under protocol {record.name} {record.version}"
-                f" (hash {record.hash[:12]}), but {pf.source_path} is now {pf.protocol.name}"
+                f"{code} runs under protocol {current.name} {current.version} (hash"
+                f" {current.hash[:12]}), but {pf.source_path} is now {pf.protocol.name}"
                 f" {pf.protocol.version} (hash {pf.short_hash}); refusing to run under a changed"
-                " protocol. Restore the file, or pass --accept-protocol-change to run on purpose"
-                " (each trial records the hash it ran under)"
+                f" protocol. Changed (each may change mid-study): {_short_list(changes)}. Restore"
+                " the file, or pass --accept-protocol-change to run on purpose (the new protocol"
+                " is stored and each trial records the hash it ran under)"
             )
-        if session.get(ProtocolRecord, pf.hash) is None:
-            study = storage.get_study(session)
-            session.add(_protocol_record(pf, study.id))
-            session.commit()
+        _store_protocol(session, study, pf)
+        return changes
+    problems = _environment_problems(session, study, current_hash, pf)
+    if problems:
+        raise ProtocolMismatchError(
+            f"the environments {pf.source_path} builds are not the ones stored for {code}'s"
+            f" protocol {current.version} (hash {current.hash[:12]}): {_short_list(problems)};"
+            " ngsc's built-in environments changed since the study began. Run with the ngsc"
+            " version the study was initialised with"
+        )
+    return []
 
 
 def _check_compatible(pf: ProtocolFile, trials: list[Trial]) -> None:
@@ -368,7 +505,12 @@ def _run(
 ) -> RunSummary:
     with Session(engine, expire_on_commit=False) as session:
         participant = storage.get_participant(session, code)
-        check_protocol(session, participant, pf, accept_protocol_change)
+        changes = check_protocol(session, participant, pf, accept_protocol_change)
+        if changes:
+            on_notice(
+                f"{code} now runs under protocol {pf.protocol.name} {pf.protocol.version} (hash"
+                f" {pf.short_hash}), stored with the study; changed: {_short_list(changes)}"
+            )
         recovered = storage.recover_running(engine, participant.id, force=recover)
         session.expire_all()
         live = storage.live_trials(session, participant.id)
@@ -502,6 +644,11 @@ class ParticipantStatus:
     next_index: int | None
     #: completed attempts (practice too) whose loop ran slow (`SlowTrial`)
     slow_trials: int = 0
+    #: the protocol it runs under now (`current_protocol_hash`): its latest attempt's, else
+    #: ``protocol_hash`` (the one it was scheduled under)
+    current_protocol_hash: str = ""
+    #: completed attempts (practice too) per protocol hash they ran under
+    completed_by_protocol: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -537,17 +684,98 @@ class AbortedAttempt:
 
 
 @dataclass(frozen=True)
+class ProtocolVersion:
+    """One protocol a study holds (``protocols``): the initial one, then each accepted change."""
+
+    hash: str
+    name: str
+    version: str
+    source_path: str
+    added_at: Any
+    #: how it differs from the study's initial protocol, ``path: old -> new``; empty for that one
+    changes: tuple[str, ...]
+    #: participants that were scheduled under it (the initial protocol: all of them)
+    scheduled: tuple[str, ...]
+    #: participants with an attempt (any status) run under it
+    ran: tuple[str, ...]
+    #: participants running under it now (`ParticipantStatus.current_protocol_hash`)
+    current: tuple[str, ...]
+
+
+@dataclass(frozen=True)
 class StudyStatus:
     study_name: str
+    #: the protocol the study was initialised with
     protocol_hash: str
     participants: list[ParticipantStatus]
     aborted: list[AbortedAttempt]
     #: completed attempts whose loop ran under 90 % of the protocol's rate over a second
     slow: list[SlowTrial] = field(default_factory=list)
+    #: every protocol version of the study, the initial one first, then by when it was accepted
+    protocols: list[ProtocolVersion] = field(default_factory=list)
+
+
+def protocol_versions(session: Session, study: Study) -> list[ProtocolVersion]:
+    """The study's protocol versions and who was scheduled, ran and runs under each.
+
+    A participant's attempts each store the hash they ran under
+    (``trials.protocol_hash``); its current protocol is its latest
+    attempt's (`current_protocol_hash`).
+    """
+    records = session.scalars(
+        select(ProtocolRecord).where(ProtocolRecord.study_id == study.id)
+    ).all()
+    initial = next((r for r in records if r.hash == study.protocol_hash), None)
+    base = json.loads(initial.canonical_json) if initial is not None else None
+    scheduled: dict[str, list[str]] = {}
+    current: dict[str, list[str]] = {}
+    for participant in session.scalars(
+        select(Participant).where(Participant.study_id == study.id).order_by(Participant.code)
+    ):
+        scheduled.setdefault(participant.protocol_hash, []).append(participant.code)
+        now = current_protocol_hash(session, participant)
+        current.setdefault(now, []).append(participant.code)
+    ran: dict[str, list[str]] = {}
+    for code, phash in session.execute(
+        select(Participant.code, Trial.protocol_hash)
+        .join(Trial, Trial.participant_id == Participant.id)
+        .where(Participant.study_id == study.id, Trial.protocol_hash.is_not(None))
+        .group_by(Participant.code, Trial.protocol_hash)
+        .order_by(Participant.code)
+    ).all():
+        if phash is not None:
+            ran.setdefault(phash, []).append(code)
+    ordered = sorted(
+        records, key=lambda r: (r.hash != study.protocol_hash, r.added_at is None, r.added_at)
+    )
+    out = []
+    for r in ordered:
+        changes: list[str] = []
+        if base is not None and r.hash != study.protocol_hash:
+            disallowed, allowed = protocol_changes(base, json.loads(r.canonical_json))
+            changes = allowed + disallowed
+        out.append(
+            ProtocolVersion(
+                hash=r.hash,
+                name=r.name,
+                version=r.version,
+                source_path=r.source_path,
+                added_at=r.added_at,
+                changes=tuple(changes),
+                scheduled=tuple(scheduled.get(r.hash, [])),
+                ran=tuple(ran.get(r.hash, [])),
+                current=tuple(current.get(r.hash, [])),
+            )
+        )
+    return out
 
 
 def study_status(db: str | os.PathLike[str]) -> StudyStatus:
-    """Progress per participant, every aborted attempt with its reason, and every slow trial.
+    """Progress per participant, every aborted attempt with its reason, every slow trial.
+
+    And the protocol versions (`protocol_versions`): which participants ran
+    and run under which (`StudyStatus.protocols`,
+    `ParticipantStatus.current_protocol_hash`, ``completed_by_protocol``).
 
     A completed attempt is slow when its lowest one-second loop rate
     (``min_rate_hz``) is under `SLOW_FRACTION` (90 %) of its
@@ -610,6 +838,17 @@ def study_status(db: str | os.PathLike[str]) -> StudyStatus:
             slow_per_code: dict[str, int] = {}
             for trial in slow:
                 slow_per_code[trial.code] = slow_per_code.get(trial.code, 0) + 1
+            versions = protocol_versions(session, study)
+            current_of = {code: v.hash for v in versions for code in v.current}
+            completed_by: dict[str, dict[str, int]] = {}
+            for code, ran_under, n in session.execute(
+                select(Participant.code, Trial.protocol_hash, func.count())
+                .join(Trial, Trial.participant_id == Participant.id)
+                .where(Trial.status == "completed", Trial.protocol_hash.is_not(None))
+                .group_by(Participant.code, Trial.protocol_hash)
+            ).all():
+                if ran_under is not None:
+                    completed_by.setdefault(code, {})[ran_under] = n
             participants = []
             for code, tally in tallies.items():
 
@@ -638,6 +877,8 @@ def study_status(db: str | os.PathLike[str]) -> StudyStatus:
                         running=count("running"),
                         next_index=next_index[code],
                         slow_trials=slow_per_code.get(code, 0),
+                        current_protocol_hash=current_of.get(code, hashes[code]),
+                        completed_by_protocol=completed_by.get(code, {}),
                     )
                 )
             aborted = [
@@ -657,6 +898,8 @@ def study_status(db: str | os.PathLike[str]) -> StudyStatus:
                     .order_by(Participant.code, Trial.schedule_index, Trial.attempt)
                 ).all()
             ]
-            return StudyStatus(study.name, study.protocol_hash, participants, aborted, slow)
+            return StudyStatus(
+                study.name, study.protocol_hash, participants, aborted, slow, versions
+            )
     finally:
         engine.dispose()

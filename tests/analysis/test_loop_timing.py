@@ -125,7 +125,8 @@ def test_cli_option(small_tables, make_db, tmp_path) -> None:
     assert res.exit_code == 0, res.output
     assert "policy: exclude" in (tmp_path / "r" / "report.md").read_text()
     bad = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "x"), "--slow-trials", "no"])
-    assert bad.exit_code == 1 and "slow_trials must be one of" in bad.output
+    # a choice of the option (listed in --help): a usage error; its wording is typer's
+    assert bad.exit_code == 2 and "Traceback" not in bad.output
 
 
 def test_one_participant_gives_an_undefined_anova_not_a_crash() -> None:

@@ -213,7 +213,7 @@ def test_cli_analyze(small_db: str, tmp_path: Path) -> None:
     assert "participant P05: left early" in (out / "report.md").read_text()
 
     bad = runner.invoke(_study_app(), ["analyze", "--db", db_file, "--exclude-trial", "12"])
-    assert bad.exit_code == 1
+    assert bad.exit_code == 2  # a malformed option: bad input
     assert "ID=reason" in bad.output
 
     missing = runner.invoke(_study_app(), ["analyze", "--db", str(tmp_path / "nope.db")])

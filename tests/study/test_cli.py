@@ -310,8 +310,8 @@ def test_export_writes_csv_and_parquet(study_db, tmp_path) -> None:
 def test_run_refuses_an_unknown_device(study_db) -> None:
     db, _ = study_db
     result = cli.invoke(app, ["run", "--participant", "P01", "--db", str(db), "--device", "wheel"])
-    assert result.exit_code == 1
-    assert "device must be one of joystick, keyboard, scripted, got 'wheel'" in result.stderr
+    assert result.exit_code == 2  # a choice of the option, listed in --help: a usage error
+    assert "'wheel' is not one of 'joystick', 'keyboard', 'scripted'" in result.stderr
 
 
 def test_run_window_size_reaches_the_runner_and_bad_sizes_are_refused(

@@ -1,21 +1,16 @@
-"""`study dry-run`: simulated participants through the real runner, storage and analysis."""
+"""`study dry-run`: simulated participants through the real runner, storage and analysis.
+
+The reduced dry-run through the CLI, and a dry-run interrupted, killed and
+resumed, are in `tests.study.test_dryrun_hardening` (one uninterrupted run
+serves both).
+"""
 
 from __future__ import annotations
 
-import json
-import os
-import re
-import signal
-import sqlite3
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
-from study.cli import app
 from study.config.protocol import load_protocol
 from study.errors import DryRunError
 from study.runtime.dryrun import participant_traits, protocol_with_overrides, safety_summary
@@ -24,11 +19,6 @@ from study.runtime.session import init_study
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "protocols" / "ngsc_2020.toml"
 PAPER_PF = load_protocol(PAPER)
-
-
-def rows(db: Path, sql: str) -> list[tuple]:
-    with sqlite3.connect(db) as conn:
-        return conn.execute(sql).fetchall()
 
 
 def test_overrides_write_the_protocol_that_runs(tmp_path: Path) -> None:
@@ -92,116 +82,3 @@ def test_the_summary_has_a_safety_line_per_method(tmp_path: Path) -> None:
         else:
             assert "deepest" not in line
     assert table["n_entered"].sum() > 0  # this synthetic study has an entry (DC)
-
-
-@pytest.mark.slow
-def test_reduced_dry_run_through_the_cli(tmp_path: Path) -> None:
-    """4 simulated participants x 1 set, analysed; the database holds the whole schedule."""
-    out = tmp_path / "dry"
-    result = CliRunner().invoke(
-        app,
-        ["dry-run", "--participants", "4", "--sets", "1", "--out", str(out), "--workers", "2"],
-    )
-    assert result.exit_code == 0, result.output
-    db = out / "study.db"
-    # every scheduled trial once as completed (a timeout is a completed trial that failed)
-    live = rows(db, "SELECT status, COUNT(*) FROM trials WHERE status != 'aborted' GROUP BY 1")
-    assert live == [("completed", 4 * (16 + 4))]
-    assert rows(db, "SELECT COUNT(*) FROM trials WHERE runner != 'simulated'") == [(0,)]
-    # samples present for every completed trial, with both command streams and loop periods
-    empty = rows(
-        db,
-        "SELECT COUNT(*) FROM trials t WHERE status = 'completed' AND NOT EXISTS"
-        " (SELECT 1 FROM samples s WHERE s.trial_id = t.id)",
-    )
-    assert empty == [(0,)]
-    nulls = rows(
-        db,
-        "SELECT COUNT(*) FROM samples WHERE user_vx IS NULL OR cmd_vx IS NULL"
-        " OR (step > 0 AND loop_period_s IS NULL)",
-    )
-    assert nulls == [(0,)]
-    # assistance changes the command somewhere, direct control never does
-    differs = dict(
-        rows(
-            db,
-            "SELECT t.method, MAX(ABS(s.user_vx - s.cmd_vx) + ABS(s.user_vy - s.cmd_vy))"
-            " FROM samples s JOIN trials t ON t.id = s.trial_id GROUP BY t.method",
-        )
-    )
-    assert differs["DC"] == 0.0
-    assert differs["NG"] > 1e-3 and differs["LB"] > 1e-3
-    # most trials succeed under every method, for every participant
-    success = rows(
-        db,
-        "SELECT p.code, t.method, AVG(t.success) FROM trials t JOIN participants p"
-        " ON p.id = t.participant_id WHERE t.status = 'completed' AND NOT t.practice"
-        " GROUP BY 1, 2",
-    )
-    assert len(success) == 16
-    assert all(rate >= 0.5 for _, _, rate in success), success
-    # the analysis ran on it, and Table I is printed
-    report = out / "report"
-    assert (report / "report.md").exists() and (report / "table1.md").exists()
-    assert "| NG" in result.output or "NG" in (report / "table1.md").read_text()
-    assert "report:" in result.output
-    assert "Safety (the gripper centre inside the obstacle):" in result.output
-    for method in ("DC", "NG", "LB", "OA"):
-        assert re.search(rf"^  {method}: \d+ of 16 trials entered", result.output, re.M), method
-    traits = json.loads((out / "participants.json").read_text())
-    assert sorted(traits) == ["S01", "S02", "S03", "S04"]
-
-
-@pytest.mark.slow
-def test_a_killed_dry_run_resumes(tmp_path: Path) -> None:
-    """SIGKILL to the whole process group part-way, then the same --db again."""
-    out = tmp_path / "dry"
-    db = out / "study.db"
-    command = [
-        sys.executable,
-        "-m",
-        "study.cli",
-        "dry-run",
-        "--participants",
-        "4",
-        "--sets",
-        "1",
-        "--out",
-        str(out),
-        "--no-analysis",
-    ]
-    proc = subprocess.Popen(
-        command,
-        cwd=ROOT,
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        deadline = time.monotonic() + 300
-        done = 0
-        while time.monotonic() < deadline and done < 12:
-            time.sleep(0.5)
-            if db.exists():
-                try:
-                    done = rows(db, "SELECT COUNT(*) FROM trials WHERE status = 'completed'")[0][0]
-                except sqlite3.OperationalError:
-                    done = 0
-        assert done >= 12, "the dry-run did not get going"
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    before = dict(rows(db, "SELECT id, ended_at FROM trials WHERE status = 'completed'"))
-    assert before and len(before) < 80
-    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert "resuming" in result.stdout + result.stderr
-    after = dict(rows(db, "SELECT id, ended_at FROM trials WHERE status = 'completed'"))
-    assert all(after.get(i) == ended for i, ended in before.items())  # kept, untouched
-    per_trial = rows(
-        db,
-        "SELECT participant_id, schedule_index, SUM(status = 'completed'),"
-        " SUM(status NOT IN ('completed', 'aborted')) FROM trials GROUP BY 1, 2",
-    )
-    assert len(per_trial) == 80
-    assert all(c == 1 and other == 0 for _, _, c, other in per_trial)

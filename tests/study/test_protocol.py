@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import errno
+import os
+
 import pytest
 from typer.testing import CliRunner
 
@@ -94,6 +97,12 @@ def test_task_and_display_defaults_are_the_task_core_and_scene_defaults(
     assert load_protocol(write_protocol(closer, "c.toml")).hash != paper.hash
 
 
+_F = "controllers.fisher"
+_CAM = "display.camera_distance_m"
+_IN = "must be in"
+_FINITE = "must be a finite number"
+_LINE = "must be one printable line"
+
 # (description, old text, new text, what the one-line error must name)
 BAD_FILES = [
     ("missing field", "participants = 16\n", "", "design.participants: required field"),
@@ -116,7 +125,7 @@ BAD_FILES = [
     ("label reveals", 'NG = "Mode B"', 'NG = "ng mode"', "labels.NG"),
     ("duplicate label", 'NG = "Mode B"', 'NG = "Mode A"', "labels.NG"),
     ("axes collide", "wz = { axis = 2", "wz = { axis = 1", "joystick: vy and wz both use axis 1"),
-    ("ngsc range", "n_samples = 48", "n_samples = 2", "controllers.fisher: n_samples"),
+    ("ngsc range", "n_samples = 48", "n_samples = 2", "controllers.fisher.n_samples"),
     ("belief method", 'method = "distance"', 'method = "bayes"', "controllers.beliefs.method"),
     ("bad version", 'version = "1.2.0"', 'version = "one"', "version"),
     ("speed law", 'speed_law = "metric"', 'speed_law = "fast"', "controllers.natural_gradient"),
@@ -147,6 +156,232 @@ BAD_FILES = [
         "display.camera_target_world_m",
     ),
     ("arm opacity 0", "arm_opacity = 0.1", "arm_opacity = 0.0", "display.arm_opacity"),
+    # issue 15: bounds on every number (stated in the message), finite floats, printable labels
+    (
+        "gain 1e308",
+        "augment_gain = 4.0",
+        "augment_gain = 1e308",
+        f"{_F}.augment_gain: {_IN} [0, 50]",
+    ),
+    ("gain inf", "augment_gain = 4.0", "augment_gain = inf", f"{_F}.augment_gain: {_FINITE}"),
+    ("gain -inf", "augment_gain = 4.0", "augment_gain = -inf", f"{_F}.augment_gain: {_FINITE}"),
+    (
+        "n_samples 1e8",
+        "n_samples = 48",
+        "n_samples = 100000000",
+        f"{_F}.n_samples: {_IN} [3, 256] (3 for a planar fit",
+    ),
+    ("n_samples as float", "n_samples = 48", "n_samples = 1e8", f"{_F}.n_samples"),
+    ("ridge 1", "ridge = 1e-10", "ridge = 1.0", f"{_F}.ridge: {_IN} [0, 0.001]"),
+    (
+        "eigen floor 1e-300",
+        "eigen_floor_per_m = 4.0",
+        "eigen_floor_per_m = 1e-300",
+        f"{_F}.eigen_floor_per_m: {_IN} [0.1, 100] 1/m",
+    ),
+    (
+        "rationality nan",
+        "rationality_per_m = 15.0",
+        "rationality_per_m = nan",
+        f"controllers.beliefs.rationality_per_m: {_FINITE}",
+    ),
+    (
+        "alpha_max -inf",
+        "alpha_max = 0.7",
+        "alpha_max = -inf",
+        f"controllers.blending.alpha_max: {_FINITE}",
+    ),
+    (
+        "avoidance margin 1e308",
+        "margin_m = 0.06",
+        "margin_m = 1e308",
+        f"controllers.avoidance.margin_m: {_IN} [0.001, 0.25] m",
+    ),
+    (
+        "population sd 1e308",
+        "reaction_delay_s = { mean = 0.25, sd = 0.05",
+        "reaction_delay_s = { mean = 0.25, sd = 1e308",
+        "simulation.population: reaction_delay_s: sd must be in [0, 2]",
+    ),
+    (
+        "lognormal sd 1e308",
+        "preferred_speed_m_s = { mean = 0.06, sd = 0.015",
+        "preferred_speed_m_s = { mean = 0.06, sd = 1e308",
+        "simulation.population: preferred_speed_m_s: a lognormal's sd must be at most 10",
+    ),
+    (
+        "population mean nan",
+        "reaction_delay_s = { mean = 0.25",
+        "reaction_delay_s = { mean = nan",
+        f"simulation.population.reaction_delay_s.mean: {_FINITE}",
+    ),
+    (
+        "population max inf",
+        "min = 0.15, max = 0.4",
+        "min = 0.15, max = inf",
+        f"simulation.population.reaction_delay_s.max: {_FINITE}",
+    ),
+    (
+        "population bound outside the trait",
+        "min = 0.15, max = 0.4",
+        "min = 0.15, max = 1e308",
+        "simulation.population: reaction_delay_s: bounds [0.15, 1e+308] must lie within [0.0, 2.0]",
+    ),
+    ("camera distance 1e308", "camera_distance_m = 0.5", "camera_distance_m = 1e308", _CAM),
+    (
+        "camera distance 1e-300",
+        "camera_distance_m = 0.5",
+        "camera_distance_m = 1e-300",
+        f"{_CAM}: {_IN} [0.05, 5] m",
+    ),
+    (
+        "camera target nan",
+        "camera_target_world_m = [0.52, 0.0, 0.0]",
+        "camera_target_world_m = [0.52, nan, 0.0]",
+        f"display.camera_target_world_m[1]: {_FINITE}",
+    ),
+    (
+        "camera target 1e308",
+        "camera_target_world_m = [0.52, 0.0, 0.0]",
+        "camera_target_world_m = [1e308, 0.0, 0.0]",
+        f"display.camera_target_world_m[0]: {_IN} [-2, 2] m",
+    ),
+    (
+        "camera yaw inf",
+        "camera_yaw_deg = -90.0",
+        "camera_yaw_deg = inf",
+        f"display.camera_yaw_deg: {_FINITE}",
+    ),
+    (
+        "obstacle radius 1e308",
+        "y_m = 0.20, radius_m = 0.025",
+        "y_m = 0.20, radius_m = 1e308",
+        f"environments[0].obstacle.radius_m: {_IN} [0.005, 0.1] m",
+    ),
+    (
+        "obstacle radius 1e-300",
+        "y_m = 0.20, radius_m = 0.025",
+        "y_m = 0.20, radius_m = 1e-300",
+        f"environments[0].obstacle.radius_m: {_IN} [0.005, 0.1] m",
+    ),
+    (
+        "obstacle height 1e308",
+        "radius_m = 0.025, height_m = 0.3",
+        "radius_m = 0.025, height_m = 1e308",
+        f"environments[0].obstacle.height_m: {_IN} [0.001, 0.5] m",
+    ),
+    (
+        "object off the table",
+        "{ x_m = 0.14, y_m = 0.30",
+        "{ x_m = 1e308, y_m = 0.30",
+        f"environments[0].objects[0].x_m: {_IN} [0, 0.5] m (the table's workspace)",
+    ),
+    (
+        "start yaw nan",
+        "yaw_rad = 1.5707963267948966",
+        "yaw_rad = nan",
+        f"environments[0].start.yaw_rad: {_FINITE}",
+    ),
+    (
+        "label newline",
+        'NG = "Mode B"',
+        'NG = "Mode\\nB"',
+        f"labels.NG: {_LINE}: character 5 is a line break",
+    ),
+    (
+        "label escape code",
+        'NG = "Mode B"',
+        'NG = "\\u001b[31mMode B"',
+        f"labels.NG: {_LINE}: character 1 is an escape",
+    ),
+    (
+        "label bidi override",
+        'NG = "Mode B"',
+        'NG = "Mode \\u202eB"',
+        f"labels.NG: {_LINE}: character 6 is U+202E",
+    ),
+    ("label trailing space", 'NG = "Mode B"', 'NG = "Mode B "', "labels.NG: must not begin or end"),
+    (
+        "label too long",
+        'NG = "Mode B"',
+        f'NG = "{"B" * 65}"',
+        "labels.NG: must be 1 to 64 characters",
+    ),
+    ("label empty", 'NG = "Mode B"', 'NG = ""', "labels.NG: must be 1 to 64 characters, got 0"),
+    (
+        "title tab",
+        'title = "Natural',
+        'title = "\\tNatural',
+        f"title: {_LINE}: character 1 is a tab",
+    ),
+    (
+        "device name bell",
+        'device_name = "Extreme 3D"',
+        'device_name = "Extreme\\u0007 3D"',
+        f"joystick.device_name: {_LINE}",
+    ),
+    (
+        "stick speed 1e-300",
+        "max_speed_m_s = 0.1",
+        "max_speed_m_s = 1e-300",
+        f"joystick.max_speed_m_s: {_IN} [0.005, 1] m/s",
+    ),
+    ("deadzone nan", "deadzone = 0.1", "deadzone = nan", f"joystick.deadzone: {_FINITE}"),
+    (
+        "rate 1e-300",
+        "control_rate_hz = 30.0",
+        "control_rate_hz = 1e-300",
+        f"timing.control_rate_hz: {_IN} [1, 1000] Hz",
+    ),
+    (
+        "timeout 1e308",
+        "trial_timeout_s = 60.0",
+        "trial_timeout_s = 1e308",
+        f"timing.trial_timeout_s: {_IN} [1, 3600] s",
+    ),
+    (
+        "grasp radius 1e-300",
+        "grasp_radius_m = 0.02",
+        "grasp_radius_m = 1e-300",
+        f"task.grasp_radius_m: {_IN} [0.001, 0.1] m",
+    ),
+    (
+        "seed 2^64",
+        "seed = 2020",
+        "seed = 18446744073709551616",
+        f"seed: {_IN} [0, 9223372036854775807]",
+    ),
+    ("version of 40 digits", 'version = "1.2.0"', f'version = "1.{"2" * 40}"', "version"),
+    (
+        "nested 40 deep",
+        "seed = 2020",
+        "seed = 2020\nx = " + "[" * 40 + "]" * 40,
+        "x[0][0]...: nested deeper than 16 levels",
+    ),
+    (
+        "nested 5000 deep",
+        "seed = 2020",
+        "seed = 2020\nx = " + "[" * 5000 + "]" * 5000,
+        "TOML nested too deeply",
+    ),
+    (
+        "escape code in a label's key",
+        'OA = "Mode D"',
+        'OA = "Mode D"\n"\\u001b[2J" = "Mode E"',
+        "labels: label for a method not in design.methods: '\\x1b[2J'",
+    ),
+    (
+        "escape code in an unknown key",
+        "control_rate_hz = 30.0",
+        'control_rate_hz = 30.0\n"\\u001b[2J" = 1',
+        "timing.'\\x1b[2J': unknown field",
+    ),
+    (
+        "nested tables 40 deep",
+        "seed = 2020",
+        "seed = 2020\nx = " + "{a = " * 40 + "1" + "}" * 40,
+        "x.a.a...: nested deeper than 16 levels",
+    ),
 ]
 
 
@@ -159,6 +394,7 @@ def test_bad_protocol_is_one_line_naming_the_field(
         load_protocol(path)
     message = str(info.value)
     assert "\n" not in message
+    assert "\x1b" not in message  # what the file holds is quoted, never sent to the terminal
     assert message.startswith(f"{path}: ")
     assert names in message
 
@@ -180,3 +416,123 @@ def test_missing_and_non_utf8_files(tmp_path) -> None:
     result = CliRunner().invoke(app, ["init", "--protocol", str(tmp_path / "nope.toml")])
     assert result.exit_code == 2
     assert "file not found" in result.stderr
+
+
+def _special_file(kind: str, tmp_path, paper_text: str):
+    """A protocol path that is not a plain small TOML file, and what its one line must say."""
+    path = tmp_path / f"{kind}.toml"
+    if kind == "fifo":
+        os.mkfifo(path)  # no writer: a plain open() would hang
+        return path, "is a FIFO (named pipe), not a regular protocol file"
+    if kind == "dev-zero-link":
+        path.symlink_to("/dev/zero")  # endless: a plain read would fill the memory
+        return path, "is a character device, not a regular protocol file"
+    if kind == "directory":
+        path.mkdir()
+        return path, "is a directory, not a protocol file"
+    if kind == "huge":
+        path.write_bytes(b"# padding\n" * 200_000)
+        return path, "larger than 1 MiB; a protocol file is a few kB"
+    if kind == "unreadable":
+        path.write_text(paper_text, encoding="utf-8")
+        path.chmod(0)
+        return path, "cannot read: Permission denied"
+    raise AssertionError(kind)
+
+
+SPECIAL_FILES = ["fifo", "dev-zero-link", "directory", "huge", "unreadable"]
+
+
+@pytest.mark.parametrize("kind", SPECIAL_FILES)
+def test_a_path_that_is_not_a_regular_small_file_is_one_line(
+    kind, tmp_path, paper_text, monkeypatch
+) -> None:
+    path, says = _special_file(kind, tmp_path, paper_text)
+    if kind == "unreadable" and os.geteuid() == 0:
+        # root reads a file without permissions: the kernel's refusal, injected
+        real_open = os.open
+
+        def refusing_open(name, flags, *args, **kwargs):
+            if os.fspath(name) == os.fspath(path):
+                raise PermissionError(errno.EACCES, "Permission denied", os.fspath(name))
+            return real_open(name, flags, *args, **kwargs)
+
+        monkeypatch.setattr(os, "open", refusing_open)
+    with pytest.raises(ProtocolError) as info:
+        load_protocol(path)
+    assert str(info.value) == f"{path}: {says}"
+    # `study init` reads the protocol before it touches the database
+    db = tmp_path / "study.db"
+    result = CliRunner().invoke(app, ["init", "--protocol", str(path), "--db", str(db)])
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    if kind == "directory":
+        return  # click refuses it first, as a usage error (dir_okay=False): the CLI's wording
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and says in lines[0], result.stderr
+
+
+def test_a_utf8_bom_is_accepted_and_dropped(paper, paper_text, tmp_path) -> None:
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + paper_text.encode("utf-8"))
+    pf = load_protocol(path)
+    assert pf.hash == paper.hash
+    assert pf.toml_text == paper_text  # stored without the mark
+    # a mark anywhere but at the start is still an error, with its place
+    path.write_bytes(paper_text.encode("utf-8") + b"\n\xef\xbb\xbfx = 1\n")
+    with pytest.raises(ProtocolError, match="TOML syntax"):
+        load_protocol(path)
+
+
+def test_the_paper_protocol_keeps_its_hash(paper) -> None:
+    # the bounds validate values and change none: the hash every study stored stays
+    assert paper.hash.startswith("202ffdca62cf")
+
+
+def _numeric_schemas(schema: dict, where: str):
+    """(where, schema) of every number or integer in a JSON schema, through anyOf and arrays."""
+    kind = schema.get("type")
+    if kind in ("number", "integer"):
+        yield where, schema
+    elif kind == "array" and "items" in schema:
+        yield from _numeric_schemas(schema["items"], f"{where}[]")
+    for option in schema.get("anyOf", []):
+        yield from _numeric_schemas(option, where)
+
+
+def test_every_number_of_the_schema_has_a_range() -> None:
+    from study.config.protocol import EXTRA_BOUNDS, Protocol
+
+    schema = Protocol.model_json_schema(by_alias=True)
+    unbounded = []
+    for name, model in schema["$defs"].items():
+        for field, prop in model.get("properties", {}).items():
+            for where, number in _numeric_schemas(prop, f"{name}.{field}"):
+                low = "minimum" in number or "exclusiveMinimum" in number
+                high = "maximum" in number or "exclusiveMaximum" in number
+                if not (low and high):
+                    unbounded.append(where)
+    # the camera's target lives in study.sim.camera; the protocol bounds it in EXTRA_BOUNDS
+    assert unbounded == ["Camera.camera_target_world_m[]"]
+    assert "display.camera_target_world_m" in EXTRA_BOUNDS
+    top = schema["properties"]
+    assert top["seed"]["minimum"] == 0 and top["seed"]["maximum"] == 2**63 - 1
+    fisher = schema["$defs"]["FisherParamsSpec"]["properties"]
+    assert (fisher["n_samples"]["minimum"], fisher["n_samples"]["maximum"]) == (3, 256)
+    assert "in [3, 256]" in fisher["n_samples"]["description"]
+    assert top["labels"]["additionalProperties"]["maxLength"] == 64
+
+
+def test_every_numeric_ngsc_setting_has_a_protocol_range() -> None:
+    import dataclasses
+    import typing
+
+    from study.config.protocol import CONTROLLER_BOUNDS
+
+    for cls, bounds in CONTROLLER_BOUNDS.items():
+        hints = typing.get_type_hints(cls)
+        numeric = {f.name for f in dataclasses.fields(cls) if hints[f.name] in (int, float)}
+        assert numeric == set(bounds), cls.__name__
+        default = cls()
+        for name, bound in bounds.items():
+            assert bound.contains(getattr(default, name)), f"{cls.__name__}.{name}"

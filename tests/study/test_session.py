@@ -205,7 +205,9 @@ def test_a_trial_running_in_a_live_process_is_not_stolen(study_db) -> None:
 
 def test_a_changed_protocol_is_refused_unless_accepted(study_db) -> None:
     db, protocol = study_db
-    protocol.write_text(mutate(protocol.read_text(), "alpha_max = 0.7", "alpha_max = 0.5"))
+    protocol.write_text(
+        mutate(protocol.read_text(), "trial_timeout_s = 60.0", "trial_timeout_s = 90.0")
+    )
     with pytest.raises(ProtocolMismatchError, match="--accept-protocol-change"):
         run_scheduled(db, "P01", ScriptedRunner())
     assert {t.status for t in _trials(db)} == {"planned"}

@@ -43,7 +43,8 @@ def test_sqlite_pragmas_and_schema_version(study_db) -> None:
     db, _ = study_db
     engine = database.open_engine(db)
     with engine.connect() as conn:
-        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        # a rollback journal: committed trials live in the .db file, never in a -wal
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "delete"
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
         version = conn.execute(
             select(schema.Meta.value).where(schema.Meta.key == "schema_version")
@@ -183,7 +184,7 @@ def test_aborted_attempt_keeps_its_samples_and_plans_the_next(study_db) -> None:
         assert kinds == ["abort"]
 
 
-def test_a_failing_write_changes_nothing_and_rescues_the_buffer(study_db, tmp_path) -> None:
+def test_a_failing_write_stores_nothing_of_it_and_rescues_the_buffer(study_db, tmp_path) -> None:
     db, _ = study_db
     engine = database.open_engine(db)
     trial = _first_trial(engine)
@@ -194,13 +195,17 @@ def test_a_failing_write_changes_nothing_and_rescues_the_buffer(study_db, tmp_pa
     for step in range(10):
         _sample(rec, step)
     rec.samples.append(rec.samples[-1])  # a duplicate step: the insert must fail
-    with pytest.raises(StorageError, match=r"could not be written.*saved in"):
+    with pytest.raises(StorageError, match=r"could not be written.*saved in") as caught:
         rec.finish(TrialOutcome("success", 1.0))
+    (saved,) = (tmp_path / "rescue").iterdir()
+    assert caught.value.rescue_path == str(saved.resolve())
     with Session(engine) as s:
-        assert s.get(Trial, trial.id).status == "running"
+        # none of its samples; the attempt aborted with the reason and the file, planned again
+        row = s.get(Trial, trial.id)
+        assert (row.status, row.rescue_path, row.n_samples) == ("aborted", str(saved.resolve()), 0)
+        assert "not stored: IntegrityError" in row.reason and str(saved.resolve()) in row.reason
         n = s.scalar(select(sqlalchemy.func.count()).select_from(schema.Sample))
         assert n == 0
-    (saved,) = (tmp_path / "rescue").iterdir()
     payload = json.loads(saved.read_text())
     assert len(payload["samples"]) == 11 and payload["final"]["status"] == "completed"
 
