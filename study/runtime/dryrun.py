@@ -145,10 +145,11 @@ def protocol_with_overrides(
     """``pf`` with another participant count or number of sets.
 
     Without overrides it is ``pf`` itself. With them, the changed protocol
-    is written to ``<out_dir>/protocol.toml`` (the file's values, with
-    ``design.participants`` / ``design.sets`` replaced) and recorded as read
-    from there, so the study records a file that really holds what ran, with
-    its own hash, and resuming reads the same file again.
+    is recorded as read from ``<out_dir>/protocol.toml`` (the file's values,
+    with ``design.participants`` / ``design.sets`` replaced), so the study
+    records a file that really holds what ran, with its own hash, and
+    resuming reads the same file again. The file itself is written by
+    `write_overridden_protocol`, once the database has accepted it.
     """
     if participants is None and sets is None:
         return pf
@@ -164,8 +165,19 @@ def protocol_with_overrides(
     )
     target = out_dir / "protocol.toml"
     text = f"# {pf.source_path} with the dry-run's overrides: {note}\n" + tomli_w.dumps(data)
-    target.write_text(text)
     return parse_protocol_text(text, str(target.resolve()))
+
+
+def write_overridden_protocol(pf: ProtocolFile, out_dir: Path) -> None:
+    """Write ``pf`` to ``<out_dir>/protocol.toml`` if `protocol_with_overrides` made it there.
+
+    Called after the database check, so a dry-run refused because its
+    database holds another study leaves that study's protocol file as it was.
+    """
+    target = (out_dir / "protocol.toml").resolve()
+    if Path(pf.source_path) == target:
+        if not target.exists() or target.read_text() != pf.toml_text:
+            target.write_text(pf.toml_text)
 
 
 def participant_number(code: str) -> int:
@@ -696,11 +708,13 @@ def dry_run(
     resumed = _has_study(url)
     if resumed:
         _check_same_study(url, pf)
+        write_overridden_protocol(pf, out)
         echo(f"resuming the dry-run in {db_target}")
     else:
         from study.runtime.session import init_study
 
         init = init_study(db_target, pf, allow_unbalanced=allow_unbalanced, simulated=True)
+        write_overridden_protocol(pf, out)
         echo(
             f"dry-run of {pf.protocol.name} ({pf.short_hash}): {init.participants} simulated"
             f" participants, {init.trials} trials, into {db_target}"

@@ -13,7 +13,12 @@ import pytest
 
 from study.config.protocol import load_protocol
 from study.errors import DryRunError
-from study.runtime.dryrun import participant_traits, protocol_with_overrides, safety_summary
+from study.runtime.dryrun import (
+    participant_traits,
+    protocol_with_overrides,
+    safety_summary,
+    write_overridden_protocol,
+)
 from study.runtime.session import init_study
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -24,6 +29,8 @@ PAPER_PF = load_protocol(PAPER)
 def test_overrides_write_the_protocol_that_runs(tmp_path: Path) -> None:
     pf = protocol_with_overrides(PAPER_PF, tmp_path, participants=4, sets=1)
     assert pf.source_path == str(tmp_path / "protocol.toml")
+    assert not (tmp_path / "protocol.toml").exists()  # written once the database accepts it
+    write_overridden_protocol(pf, tmp_path)
     again = load_protocol(tmp_path / "protocol.toml")
     assert again.hash == pf.hash != load_protocol(PAPER).hash
     assert (pf.protocol.design.participants, pf.protocol.design.sets) == (4, 1)

@@ -39,6 +39,7 @@ from typer.testing import CliRunner, Result
 
 from study.cli import app
 from study.config.protocol import load_protocol
+from study.errors import DryRunError
 from study.runtime.dryrun import DryRunResult
 from tests.study import dryrun_faults
 from tests.study.dryrun_faults import PAPER
@@ -592,3 +593,25 @@ def test_interrupted_killed_and_resumed_dry_run_stores_the_same_samples(
     assert got.keys() == expected.keys()
     differ = [key for key in expected if got[key] != expected[key]]
     assert not differ, f"{len(differ)} trials differ from the uninterrupted dry-run: {differ[:8]}"
+
+
+def test_a_refused_dry_run_leaves_the_studys_protocol_file_as_it_was(tmp_path: Path) -> None:
+    """Another participant count into the same folder is refused before anything is written."""
+    from study.runtime.dryrun import dry_run
+
+    out = tmp_path / "dry"
+    in_process("scripted", out, participants=1)
+    written = (out / "protocol.toml").read_text()
+    assert "participants = 1" in written
+    with pytest.raises(DryRunError):
+        dry_run(
+            load_protocol(PAPER),
+            out,
+            participants=2,
+            sets=1,
+            allow_unbalanced=True,
+            analyze=False,
+            echo=lambda _message: None,
+            runner_factory=dryrun_faults.scripted,
+        )
+    assert (out / "protocol.toml").read_text() == written
