@@ -1,6 +1,7 @@
 """Same samples, same speed: a 4 x 1 dry-run of this tree against an earlier commit.
 
 Run: python benchmarks/same_samples.py [--before REF] [--rounds 3] [--workers 2]
+     [--participants 4] [--reference]
 
 ``REF`` (default ``HEAD~1``) is checked out into a temporary git worktree;
 both trees run ``study dry-run --participants 4 --sets 1 --no-analysis``
@@ -19,7 +20,9 @@ For each run it prints:
   steps stored: the per-step CPU.
 
 It exits 1 if any sample hash differs from the before tree's. The per-step
-ratio after / before is the median over rounds.
+ratio after / before is the median over rounds. ``--reference`` also times
+bare PyBullet IK plus joint reset along a headless trial's path in this
+process (`dry_run.reference_step_s`), before and after the rounds.
 """
 
 from __future__ import annotations
@@ -72,11 +75,14 @@ def sample_hash(db: Path) -> tuple[str, str, int]:
     return h.hexdigest(), g.hexdigest(), n
 
 
-def run_tree(tree: Path, out: Path, workers: int) -> tuple[float, str, str, int]:
-    """(CPU seconds, samples' hash, trials' hash, steps) of one 4 x 1 dry-run of ``tree``."""
+def run_tree(
+    tree: Path, out: Path, workers: int, participants: int = 4
+) -> tuple[float, str, str, int]:
+    """(CPU seconds, samples' hash, trials' hash, steps) of one N x 1 dry-run of ``tree``."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    args = [sys.executable, "-c", _CLI, "dry-run", "--participants", "4", "--sets", "1"]
+    args = [sys.executable, "-c", _CLI, "dry-run", "--participants", str(participants)]
+    args += ["--sets", "1"]
     args += ["--out", str(out), "--workers", str(workers), "--no-analysis"]
     protocol = tree / "protocols" / "ngsc_2020.toml"
     args += ["--protocol", str(protocol)]
@@ -94,7 +100,15 @@ def main() -> int:
     parser.add_argument("--before", default="HEAD~1", help="git ref to compare with")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--participants", type=int, default=4)
+    parser.add_argument("--reference", action="store_true", help="time bare IK + joint reset")
     args = parser.parse_args()
+    reference = []
+    if args.reference:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from dry_run import reference_step_s
+
+        reference.append(reference_step_s())
 
     tmp = Path(tempfile.mkdtemp(prefix="same-samples-"))
     before_tree = tmp / "before"
@@ -114,7 +128,9 @@ def main() -> int:
     try:
         for k in range(args.rounds):
             for name, tree in (("before", before_tree), ("after", ROOT)):
-                cpu, samples, trials, steps = run_tree(tree, tmp / f"{name}-{k}", args.workers)
+                cpu, samples, trials, steps = run_tree(
+                    tree, tmp / f"{name}-{k}", args.workers, args.participants
+                )
                 per_step[name].append(cpu / steps)
                 hashes[name].add((samples, trials))
                 print(
@@ -130,6 +146,13 @@ def main() -> int:
     a = statistics.median(per_step["after"])
     print(f"per-step CPU, median of {args.rounds}: before {b * 1e6:.0f} us, after {a * 1e6:.0f} us")
     print(f"ratio after / before: {a / b:.3f}")
+    if args.reference:
+        reference.append(reference_step_s())
+        ref = min(reference)
+        print(
+            f"bare PyBullet IK + joint reset, same run: {ref * 1e6:.0f} us/step"
+            f" (before {b / ref:.2f}x, after {a / ref:.2f}x of it)"
+        )
     same_samples = {s for s, _ in hashes["before"]} == {s for s, _ in hashes["after"]}
     same_trials = {t for _, t in hashes["before"]} == {t for _, t in hashes["after"]}
     one = len(hashes["before"] | hashes["after"]) == 1

@@ -76,6 +76,14 @@ class DryRunError(Error):
     """A dry-run that cannot start or finish (a database of another study, a participant stuck)."""
 
 
+class SweepError(Error, ValueError):
+    """A sweep file that cannot run (unknown field, refused value, empty grid), or its folder."""
+
+
+class ClusterError(Error):
+    """The Dask cluster of a sweep cannot be reached or started."""
+
+
 # --- issue 15: PROTOCOL ---
 
 

@@ -4,6 +4,7 @@
 - `session`: ``run``, ``status``;
 - `data`: ``export``, ``analyze``;
 - `simulate`: ``dry-run``;
+- `sweep_cmd`: ``sweep``, ``sweep-report`` (simulated cohorts over a grid, on Dask);
 - `devices_cmd`: ``devices``;
 - `station`: ``check-station``;
 - `policy`: ``train-policy``, ``policy-figures`` (`train_policy`, `policy_figures`);
@@ -84,3 +85,4 @@ for group in (plan.app, session.app, data.app, simulate.app, devices_cmd.app, po
     app.add_typer(group)
 app.add_typer(station.app)
 app.add_typer(__import__("study.cli.storage_cmd", fromlist=["app"]).app)  # verify, recover-unsaved
+app.add_typer(__import__("study.cli.sweep_cmd", fromlist=["app"]).app)  # sweep, sweep-report

@@ -56,7 +56,7 @@ from typer.core import TyperGroup
 try:  # typer >= 0.22 carries its own click
     from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
 except ImportError:  # pragma: no cover - an older typer on click
-    from click.exceptions import (  # type: ignore[no-redef,import-not-found,unused-ignore]
+    from click.exceptions import (  # type: ignore[no-redef,import-not-found,assignment,unused-ignore]
         ClickException,
         NoArgsIsHelpError,
         UsageError,

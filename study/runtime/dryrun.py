@@ -307,7 +307,7 @@ class _StopPoints:
         self.runner.close()
 
 
-def _run_participant(
+def run_participant_to_end(
     db: str, code: str, pf: ProtocolFile, rescue_dir: Path, runner_factory: RunnerFactory
 ) -> str | None:
     """Worker: run ``code``'s pending trials until none is left (or it keeps failing); the error.
@@ -373,7 +373,7 @@ def _worker(
                 return
             if code is None:
                 return
-            error = _run_participant(db, code, pf, rescue_dir, runner_factory)
+            error = run_participant_to_end(db, code, pf, rescue_dir, runner_factory)
             _Stop.check()
             conn.send((code, error))
     except KeyboardInterrupt:
@@ -705,9 +705,9 @@ def dry_run(
     pf = protocol_with_overrides(protocol, out, participants, sets)
     db_target = db if db is not None else str(out / "study.db")
     url = storage.resolve_url(db_target)
-    resumed = _has_study(url)
+    resumed = has_study(url)
     if resumed:
-        _check_same_study(url, pf)
+        check_same_study(url, pf)
         write_overridden_protocol(pf, out)
         echo(f"resuming the dry-run in {db_target}")
     else:
@@ -720,7 +720,7 @@ def dry_run(
             f" participants, {init.trials} trials, into {db_target}"
         )
     codes = _participant_codes(url)
-    _write_traits(out / "participants.json", pf, codes)
+    write_traits(out / "participants.json", pf, codes)
 
     engine = storage.open_engine(db_target)
     try:
@@ -817,7 +817,7 @@ def _one_thread_per_worker() -> Iterator[None]:
                 os.environ[k] = v
 
 
-def _has_study(url: str) -> bool:
+def has_study(url: str) -> bool:
     """Whether ``url`` holds a study already; False for a missing file or an empty database."""
     if url.startswith("sqlite:///") and not Path(url.removeprefix("sqlite:///")).exists():
         return False
@@ -833,7 +833,7 @@ def _has_study(url: str) -> bool:
         engine.dispose()
 
 
-def _check_same_study(url: str, pf: ProtocolFile) -> None:
+def check_same_study(url: str, pf: ProtocolFile) -> None:
     engine = storage.open_engine(url)
     try:
         with Session(engine) as session:
@@ -859,7 +859,7 @@ def _participant_codes(url: str) -> list[str]:
         engine.dispose()
 
 
-def _write_traits(path: Path, pf: ProtocolFile, codes: list[str]) -> None:
+def write_traits(path: Path, pf: ProtocolFile, codes: list[str]) -> None:
     """Each simulated participant's traits, beside the database, for the record."""
     traits = {code: participant_traits(pf, code).as_dict() for code in codes}
     path.write_text(json.dumps(traits, indent=2) + "\n")

@@ -1,0 +1,875 @@
+"""``study sweep``: many simulated cohorts over a grid of protocol settings, on Dask.
+
+A lab planning a study asks how many participants it needs and how much
+its conclusions depend on the choices the paper leaves open (NG's
+eigenvalue floor, N, the bandwidth, the speed law; the participants'
+skill). Both need many simulated cohorts; a sweep runs them on a Dask
+cluster: a `distributed.LocalCluster` on this machine by default, or an
+existing scheduler (``tcp://HOST:PORT``) with the same code.
+
+The sweep file
+--------------
+A TOML file::
+
+    name = "ng-floor"                       # optional; default the file's stem
+    protocol = "../protocols/ngsc_2020.toml" # relative to the sweep file; default the paper's
+    replicates = 2                          # cohorts per cell, each with its own seed
+
+    [fixed]                                 # set in every cell
+    "design.participants" = 4
+    "design.sets" = 1
+
+    [grid]                                  # every combination is a cell
+    "controllers.fisher.eigen_floor_per_m" = [0.5, 1.0]
+    "controllers.natural_gradient.speed_law" = ["metric", "attenuate"]
+
+A key is the dotted path of any protocol field (quoted, or as nested
+tables: ``[grid.controllers.fisher]``); a grid value is a non-empty list.
+Every cell's protocol is validated before anything runs, so an unknown
+field, a value the protocol refuses, an empty grid or a field in both
+``fixed`` and ``grid`` is one line naming it (`study.errors.SweepError`).
+
+Cohorts and seeds
+-----------------
+Cell ``c01``'s replicate ``r`` is one cohort: the base protocol with the
+cell's settings and ``seed = base seed + r`` (replicate 0 keeps the base
+seed), written to ``DIR/cells/c01/r00/protocol.toml``, its database beside
+it. The cohort is exactly the dry-run of that protocol file: ``study
+dry-run --protocol DIR/cells/c01/r00/protocol.toml`` stores the same
+samples (`study.runtime.dryrun`: a simulated trial is a function of its
+protocol, participant and schedule index).
+
+Work and storage
+----------------
+Each participant of each cohort is one Dask task (`simulate_participant`).
+The task runs the participant's whole schedule with the dry-run's own
+runner and session, into a temporary database on the worker's own disk,
+and returns the attempts (rows, samples, events); the sweep's process
+(the Dask client) writes them into the cohort's database
+(`store_participant`). Workers never need the client's disk, and the
+client is the only writer of the cohort databases.
+
+- **Resume.** Run the same command again with the same ``--out``: the
+  manifest and the sweep file must match; participants whose trials are
+  all completed get no task, and a returned trial whose schedule index is
+  already completed in the cohort's database is not stored again.
+- **A lost worker.** Dask runs its tasks again on another worker
+  (``distributed.scheduler.allowed-failures`` times; then the participant
+  is reported as failed and the others go on). A result is stored only
+  when it reaches the client, once, so nothing is stored twice.
+- **Ctrl-C** cancels the tasks and closes the cluster; what was stored
+  stays, and the next run resumes it.
+
+``DIR/manifest.json`` describes the sweep (format 1: name, base protocol
+and hash, grid, fixed, replicates, and per cell its settings and cohorts
+with their seed, folder, protocol hash, participants and whether every
+scheduled trial is completed); `analysis.sweep` and `analysis.power`
+read it. It is written before any task runs and rewritten as cohorts
+complete.
+
+Example::
+
+    study sweep sweep.toml --out sweeps/ng-floor --workers 2
+    study sweep sweep.toml --out sweeps/ng-floor --scheduler tcp://10.0.0.5:8786
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import logging
+import os
+import socket
+import tempfile
+import time
+import tomllib
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+from sqlalchemy import Engine, select
+from sqlalchemy.orm import Session
+
+from study.config.protocol import DEFAULT_PROTOCOL, ProtocolFile, load_protocol, parse_protocol_text
+from study.errors import ClusterError, ProtocolError, SweepError
+from study.record import database as storage
+from study.record.schema import (
+    EVENT_COLUMN_NAMES,
+    SAMPLE_COLUMN_NAMES,
+    Event,
+    Participant,
+    Sample,
+    Trial,
+)
+
+#: the manifest's layout version
+MANIFEST_FORMAT = 1
+#: the sweep file's top-level keys
+SWEEP_KEYS = ("name", "protocol", "replicates", "fixed", "grid")
+#: at most this many cohorts in one sweep (a typo in a grid should not start a month of work)
+MAX_COHORTS = 10_000
+#: seconds to wait for an existing scheduler before giving up
+CONNECT_TIMEOUT_S = 10.0
+
+#: the ``trials`` columns a worker's attempt carries to the client (the rest is the schedule's)
+ATTEMPT_COLUMNS = (
+    "status",
+    "outcome",
+    "success",
+    "duration_s",
+    "reason",
+    "runner",
+    "protocol_hash",
+    "started_at",
+    "ended_at",
+    "timeout_s",
+    "control_rate_hz",
+    "n_samples",
+    "achieved_rate_hz",
+    "min_rate_hz",
+    "overruns",
+    "device",
+    "simulated_input",
+    "screen_px",
+    "window_px",
+    "host",
+    "pid",
+)
+#: of those, what `study.record.database.mark_running` sets
+_STATION_COLUMNS = ("device", "simulated_input", "screen_px", "window_px")
+_FINAL_COLUMNS = (
+    "status",
+    "outcome",
+    "success",
+    "duration_s",
+    "reason",
+    "ended_at",
+    "n_samples",
+    "achieved_rate_hz",
+    "min_rate_hz",
+    "overruns",
+    "host",
+    "pid",
+)
+
+
+# --------------------------------------------------------------------------- the sweep file
+
+
+@dataclass(frozen=True)
+class CohortPlan:
+    """One cohort: a cell's protocol with one replicate's seed."""
+
+    replicate: int
+    seed: int
+    #: relative to the sweep's folder, e.g. ``cells/c00/r00``
+    rel_dir: str
+    protocol: ProtocolFile
+
+    @property
+    def participants(self) -> int:
+        return self.protocol.protocol.design.participants
+
+
+@dataclass(frozen=True)
+class CellPlan:
+    id: str
+    #: the grid's value of each grid field in this cell, in the file's order
+    settings: dict[str, Any]
+    cohorts: tuple[CohortPlan, ...]
+
+    @property
+    def label(self) -> str:
+        return ", ".join(f"{k}={_show(v)}" for k, v in self.settings.items())
+
+
+@dataclass(frozen=True)
+class SweepPlan:
+    """A validated sweep file: every cell's every cohort has a validated protocol."""
+
+    name: str
+    source_path: str
+    sweep_text: str
+    base: ProtocolFile
+    replicates: int
+    grid: dict[str, list[Any]]
+    fixed: dict[str, Any]
+    cells: tuple[CellPlan, ...]
+
+    @property
+    def cohorts(self) -> list[tuple[CellPlan, CohortPlan]]:
+        return [(cell, cohort) for cell in self.cells for cohort in cell.cohorts]
+
+    def manifest(self, complete: Mapping[str, bool] | None = None) -> dict[str, Any]:
+        """The manifest (module docstring); ``complete`` maps a cohort's folder to its state."""
+        done = dict(complete or {})
+        return {
+            "format": MANIFEST_FORMAT,
+            "name": self.name,
+            "base_protocol": self.base.source_path,
+            "base_hash": self.base.hash,
+            "replicates": self.replicates,
+            "grid": self.grid,
+            "fixed": self.fixed,
+            "cells": [
+                {
+                    "id": cell.id,
+                    "settings": cell.settings,
+                    "label": cell.label,
+                    "cohorts": [
+                        {
+                            "replicate": c.replicate,
+                            "seed": c.seed,
+                            "dir": c.rel_dir,
+                            "protocol": f"{c.rel_dir}/protocol.toml",
+                            "db": f"{c.rel_dir}/study.db",
+                            "protocol_hash": c.protocol.hash,
+                            "participants": c.participants,
+                            "complete": bool(done.get(c.rel_dir, False)),
+                        }
+                        for c in cell.cohorts
+                    ],
+                }
+                for cell in self.cells
+            ],
+        }
+
+
+def _show(value: Any) -> str:
+    return json.dumps(value) if not isinstance(value, str) else value
+
+
+def _flatten(table: Mapping[str, Any], where: str, prefix: str = "") -> dict[str, Any]:
+    """Dotted paths to values: ``{"a": {"b": 1}}`` -> ``{"a.b": 1}`` (a list is a value)."""
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict):
+            nested = _flatten(value, where, path + ".")
+            if not nested:
+                raise SweepError(f"{where}: [{path}] is an empty table")
+            out.update(nested)
+        else:
+            out[path] = value
+    return out
+
+
+def _set_path(data: dict[str, Any], path: str, value: Any, where: str) -> None:
+    """Set the protocol field at dotted ``path`` in the TOML ``data`` (tables made as needed)."""
+    parts = path.split(".")
+    if any(not p for p in parts):
+        raise SweepError(f"{where}: {path!r} is not a dotted field path")
+    node = data
+    for i, part in enumerate(parts[:-1]):
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise SweepError(
+                f"{where}: {path}: {'.'.join(parts[: i + 1])} is a value in the protocol, not a"
+                " table"
+            )
+        node = child
+    node[parts[-1]] = value
+
+
+def load_sweep(path: str | os.PathLike[str]) -> SweepPlan:
+    """Read and validate a sweep file (module docstring); `SweepError` names any problem."""
+    p = Path(path)
+    where = str(p)
+    try:
+        text = p.read_text(encoding="utf-8").removeprefix("\ufeff")
+    except FileNotFoundError:
+        raise SweepError(f"{where}: no such sweep file") from None
+    except IsADirectoryError:
+        raise SweepError(f"{where}: is a folder, not a sweep file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SweepError(f"{where}: cannot be read: {e}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SweepError(" ".join(f"{where}: TOML syntax: {e}".split())) from None
+    return parse_sweep(data, text, where, base_dir=p.resolve().parent, name=p.stem)
+
+
+def parse_sweep(
+    data: Mapping[str, Any],
+    text: str,
+    where: str,
+    *,
+    base_dir: Path,
+    name: str,
+) -> SweepPlan:
+    """A `SweepPlan` from the sweep file's tables (see `load_sweep`)."""
+    unknown = sorted(set(data) - set(SWEEP_KEYS))
+    if unknown:
+        raise SweepError(
+            f"{where}: unknown key {unknown[0]!r}; a sweep file has {', '.join(SWEEP_KEYS)}"
+        )
+    sweep_name = data.get("name", name)
+    if not isinstance(sweep_name, str) or not sweep_name.strip() or len(sweep_name) > 100:
+        raise SweepError(f"{where}: name must be a non-empty line of at most 100 characters")
+    replicates = data.get("replicates", 1)
+    if isinstance(replicates, bool) or not isinstance(replicates, int) or not 1 <= replicates:
+        raise SweepError(f"{where}: replicates must be a whole number >= 1, got {replicates!r}")
+    base = _base_protocol(data.get("protocol"), where, base_dir)
+    for key in ("fixed", "grid"):
+        if not isinstance(data.get(key, {}), dict):
+            raise SweepError(f"{where}: {key} must be a table of dotted protocol fields")
+    fixed = _flatten(data.get("fixed", {}), where)
+    grid = _flatten(data.get("grid", {}), where)
+    if not grid:
+        raise SweepError(
+            f"{where}: the grid is empty; give [grid] at least one field with a list of values"
+        )
+    for path, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise SweepError(
+                f"{where}: grid.{path} must be a non-empty list of values, got {_show(values)}"
+            )
+        shown = [json.dumps(v, sort_keys=True) for v in values]
+        if len(set(shown)) != len(shown):
+            raise SweepError(f"{where}: grid.{path} repeats a value: {_show(values)}")
+    both = sorted(set(grid) & set(fixed))
+    if both:
+        raise SweepError(f"{where}: {both[0]} is in both [fixed] and [grid]")
+    n_cells = 1
+    for values in grid.values():
+        n_cells *= len(values)
+    if n_cells * replicates > MAX_COHORTS:
+        raise SweepError(
+            f"{where}: {n_cells} cells x {replicates} replicates is more than {MAX_COHORTS}"
+            " cohorts; split the sweep"
+        )
+    base_data = tomllib.loads(base.toml_text)
+    fields = list(grid)
+    cells: list[CellPlan] = []
+    for i, combo in enumerate(itertools.product(*(grid[f] for f in fields))):
+        settings = dict(zip(fields, combo, strict=True))
+        cell_id = f"c{i:02d}" if n_cells <= 100 else f"c{i:04d}"
+        cohorts = tuple(
+            _cohort(base, base_data, fixed, settings, cell_id, r, where) for r in range(replicates)
+        )
+        cells.append(CellPlan(cell_id, settings, cohorts))
+    return SweepPlan(sweep_name, where, text, base, replicates, grid, fixed, tuple(cells))
+
+
+def _base_protocol(value: Any, where: str, base_dir: Path) -> ProtocolFile:
+    if value is None:
+        path = Path(DEFAULT_PROTOCOL)
+    elif isinstance(value, str) and value.strip():
+        path = Path(value) if Path(value).is_absolute() else base_dir / value
+    else:
+        raise SweepError(f"{where}: protocol must be the path of a protocol file")
+    try:
+        return load_protocol(path)
+    except ProtocolError as e:
+        raise SweepError(f"{where}: base protocol: {e}") from None
+
+
+def _cohort(
+    base: ProtocolFile,
+    base_data: Mapping[str, Any],
+    fixed: Mapping[str, Any],
+    settings: Mapping[str, Any],
+    cell_id: str,
+    replicate: int,
+    where: str,
+) -> CohortPlan:
+    data = json.loads(json.dumps(base_data))  # a deep copy of plain TOML values
+    for path, value in {**fixed, **settings}.items():
+        _set_path(data, path, value, where)
+    seed = data.get("seed")
+    if isinstance(seed, int) and not isinstance(seed, bool):
+        data["seed"] = seed + replicate
+    rel = f"cells/{cell_id}/r{replicate:02d}"
+    label = ", ".join(f"{k}={_show(v)}" for k, v in settings.items())
+    head = f"# sweep {where}, cell {cell_id} ({label}), replicate {replicate}\n"
+    try:
+        text = head + tomli_w.dumps(data)
+    except (TypeError, ValueError) as e:
+        raise SweepError(f"{where}: cell {cell_id} ({label}): {e}") from None
+    try:
+        pf = parse_protocol_text(text, f"{rel}/protocol.toml", f"cell {cell_id} ({label})")
+    except ProtocolError as e:
+        raise SweepError(f"{where}: {e}") from None
+    return CohortPlan(replicate, pf.protocol.seed, rel, pf)
+
+
+# --------------------------------------------------------------------------- the worker's task
+
+
+@dataclass
+class ParticipantResult:
+    """What a worker returns for one participant: its attempts in the order they ran."""
+
+    code: str
+    #: each attempt: (schedule_index, trial columns `ATTEMPT_COLUMNS`, samples, events)
+    attempts: list[tuple[int, dict[str, Any], list[tuple[Any, ...]], list[dict[str, Any]]]]
+    #: why the participant's run stopped early, or None
+    error: str | None
+    #: the worker's CPU seconds for the task (user + system) and its wall time
+    cpu_s: float = 0.0
+    wall_s: float = 0.0
+    #: the worker process's peak resident memory (VmHWM, MiB), None where unknown
+    peak_rss_mib: float | None = None
+    host: str = ""
+    pid: int = 0
+
+
+def simulate_participant(
+    protocol_text: str,
+    source_path: str,
+    code: str,
+    runner_factory: Callable[[ProtocolFile, str], Any] | None = None,
+) -> ParticipantResult:
+    """Run simulated participant ``code``'s whole schedule; its attempts (a Dask task).
+
+    The same runner and session as ``study dry-run`` (`study.runtime.dryrun`),
+    into a temporary database on this process's disk, read back and
+    returned; single-threaded BLAS (the matrices are small, and threads
+    would compete with the other workers for the cores).
+    """
+    from threadpoolctl import threadpool_limits
+
+    from study.runtime import dryrun
+    from study.runtime.session import init_study
+
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    pf = parse_protocol_text(protocol_text, source_path)
+    factory = runner_factory or dryrun.make_simulated_runner
+    with tempfile.TemporaryDirectory(prefix="study-sweep-", dir=_scratch_dir()) as tmp:
+        db = str(Path(tmp) / "study.db")
+        init_study(db, pf, allow_unbalanced=True, simulated=True)
+        with threadpool_limits(1):
+            error = dryrun.run_participant_to_end(db, code, pf, Path(tmp) / "unsaved", factory)
+        engine = storage.open_engine(db)
+        try:
+            attempts = read_attempts(engine, code)
+        finally:
+            engine.dispose()
+    return ParticipantResult(
+        code,
+        attempts,
+        error,
+        cpu_s=time.process_time() - cpu0,
+        wall_s=time.perf_counter() - wall0,
+        peak_rss_mib=peak_rss_mib(),
+        host=socket.gethostname(),
+        pid=os.getpid(),
+    )
+
+
+def _scratch_dir() -> str | None:
+    """Where a task's temporary database goes: /dev/shm (memory) where writable, else the
+    system's temporary folder. The database is scratch, read back at once, so the sync to
+    disk that a study database does at every commit is only waiting here."""
+    shm = Path("/dev/shm")
+    return str(shm) if shm.is_dir() and os.access(shm, os.W_OK) else None
+
+
+def peak_rss_mib() -> float | None:
+    """This process's peak resident set (VmHWM) in MiB; None where /proc does not say."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return None
+
+
+def read_attempts(
+    engine: Engine, code: str
+) -> list[tuple[int, dict[str, Any], list[tuple[Any, ...]], list[dict[str, Any]]]]:
+    """Participant ``code``'s finished attempts (completed and aborted) in the order they ran."""
+    sample_cols = [Sample.__table__.c[c] for c in SAMPLE_COLUMN_NAMES]
+    event_cols = [c for c in EVENT_COLUMN_NAMES if c not in ("id", "trial_id")]
+    out = []
+    with Session(engine) as session:
+        trials = session.scalars(
+            select(Trial)
+            .join(Participant, Participant.id == Trial.participant_id)
+            .where(Participant.code == code, Trial.status.in_(("completed", "aborted")))
+            .order_by(Trial.ended_at, Trial.id)
+        ).all()
+        for t in trials:
+            samples = [
+                tuple(r)
+                for r in session.execute(
+                    select(*sample_cols)
+                    .where(Sample.__table__.c.trial_id == t.id)
+                    .order_by(Sample.__table__.c.step)
+                )
+            ]
+            events = [
+                {c: getattr(e, c) for c in event_cols}
+                for e in session.scalars(
+                    select(Event)
+                    .where(Event.__table__.c.trial_id == t.id)
+                    .order_by(Event.__table__.c.id)
+                )
+            ]
+            out.append(
+                (t.schedule_index, {c: getattr(t, c) for c in ATTEMPT_COLUMNS}, samples, events)
+            )
+    return out
+
+
+# --------------------------------------------------------------------------- the client's storage
+
+
+def store_participant(engine: Engine, result: ParticipantResult) -> int:
+    """Write a worker's attempts of one participant into the cohort's database; how many.
+
+    Each attempt becomes the participant's next planned attempt at its
+    schedule index, marked running and written in one transaction, as the
+    session would (`study.record.database.mark_running`, `write_attempt`:
+    content hash, triggers and all). An attempt whose schedule index is
+    already completed in the database is skipped, so a result delivered
+    twice, or a resumed sweep, never stores a trial twice. Attempts a dead
+    sweep process left running are stored as aborted first
+    (`study.record.database.recover_running`).
+    """
+    with Session(engine) as session:
+        participant = storage.get_participant(session, result.code)
+        pid = participant.id
+    storage.recover_running(engine, pid)
+    stored = 0
+    for schedule_index, columns, samples, events in result.attempts:
+        with Session(engine) as session:
+            rows = session.scalars(
+                select(Trial).where(
+                    Trial.participant_id == pid, Trial.schedule_index == schedule_index
+                )
+            ).all()
+            if any(t.status == "completed" for t in rows):
+                continue
+            planned = [t for t in rows if t.status == "planned"]
+            if not planned:
+                raise SweepError(
+                    f"{result.code} trial {schedule_index}: no planned attempt in the cohort's"
+                    " database to store the worker's attempt into"
+                )
+            trial_id = planned[0].id
+        storage.mark_running(
+            engine,
+            trial_id,
+            runner=str(columns["runner"]),
+            protocol_hash=str(columns["protocol_hash"]),
+            started_at=columns["started_at"],
+            timeout_s=columns["timeout_s"],
+            control_rate_hz=columns["control_rate_hz"],
+            station={k: columns[k] for k in _STATION_COLUMNS},
+        )
+        final = {k: columns[k] for k in _FINAL_COLUMNS if columns[k] is not None}
+        final["status"] = columns["status"]
+        storage.write_attempt(
+            engine,
+            trial_id,
+            samples=[(trial_id, *row[1:]) for row in samples],
+            events=[{"trial_id": trial_id, **e} for e in events],
+            final=final,
+        )
+        stored += 1
+    return stored
+
+
+def cohort_state(engine: Engine) -> dict[str, int]:
+    """Per participant code, its scheduled trials not completed (0: the participant is done)."""
+    from sqlalchemy import func
+
+    with Session(engine) as session:
+        rows = session.execute(
+            select(Participant.code, func.count(Trial.id))
+            .join(Trial, Trial.participant_id == Participant.id, isouter=True)
+            .where(Trial.status.in_(("planned", "running")))
+            .group_by(Participant.code)
+        ).all()
+        codes = session.scalars(select(Participant.code).order_by(Participant.code)).all()
+    left = {code: int(n) for code, n in rows}
+    return {code: left.get(code, 0) for code in codes}
+
+
+# --------------------------------------------------------------------------- running a sweep
+
+
+@dataclass
+class CohortOutcome:
+    cell: str
+    replicate: int
+    rel_dir: str
+    participants: int
+    #: participants with every scheduled trial completed, at the end
+    done: int
+    complete: bool
+
+
+@dataclass
+class SweepResult:
+    out_dir: Path
+    cohorts: list[CohortOutcome]
+    #: participant tasks run now (not skipped as complete)
+    tasks: int
+    #: per failed task ("c00/r01 S03"), why
+    errors: dict[str, str] = field(default_factory=dict)
+    wall_time_s: float = 0.0
+    #: the workers' CPU seconds over the tasks run now, and their largest peak memory (MiB)
+    worker_cpu_s: float = 0.0
+    worker_peak_rss_mib: float | None = None
+    trials_stored: int = 0
+    resumed: bool = False
+
+    @property
+    def complete(self) -> bool:
+        return all(c.complete for c in self.cohorts)
+
+
+def _write_json(path: Path, data: Any) -> None:
+    """Write ``data`` as JSON atomically (a reader never sees half a manifest)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def _check_folder(plan: SweepPlan, out: Path) -> bool:
+    """Whether ``out`` holds this sweep already (resume); SweepError if it holds another."""
+    manifest = out / "manifest.json"
+    if not manifest.exists():
+        if out.exists() and any(out.iterdir()):
+            raise SweepError(f"{out} is not empty and holds no sweep; use another --out")
+        return False
+    try:
+        old = json.loads(manifest.read_text())
+    except (OSError, ValueError) as e:
+        raise SweepError(f"{manifest} cannot be read: {e}") from None
+    new = plan.manifest()
+    keys = ("format", "base_hash", "replicates", "grid", "fixed")
+    same = isinstance(old, dict) and all(
+        json.dumps(old.get(k), sort_keys=True) == json.dumps(new[k], sort_keys=True) for k in keys
+    )
+    if not same:
+        raise SweepError(
+            f"{out} holds another sweep ({old.get('name') if isinstance(old, dict) else '?'});"
+            " use another --out, or the same sweep file to resume it"
+        )
+    return True
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None, workers: int, echo: Callable[[str], None]) -> Iterator[Any]:
+    """A Dask client: of a new `distributed.LocalCluster` (``workers`` processes, one thread
+    each), or connected to ``scheduler``. `ClusterError` (one line) if it cannot be had."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as e:  # a dependency; only a broken install lacks it
+        raise ClusterError(f"dask.distributed is not installed ({e})") from None
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+    if scheduler is not None:
+        try:
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError) as e:
+            raise ClusterError(
+                " ".join(f"cannot reach the Dask scheduler at {scheduler}: {e}".split())
+            ) from None
+        try:
+            n = len(client.scheduler_info().get("workers", {}))
+            echo(f"connected to the Dask scheduler at {scheduler} ({n} workers)")
+            yield client
+        finally:
+            client.close()
+        return
+    try:
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+    except Exception as e:
+        raise ClusterError(" ".join(f"cannot start a local Dask cluster: {e}".split())) from None
+    try:
+        client = Client(cluster)
+        try:
+            yield client
+        finally:
+            client.close()
+    finally:
+        cluster.close()
+
+
+def run_sweep(
+    plan: SweepPlan,
+    out_dir: str | os.PathLike[str],
+    *,
+    workers: int = 2,
+    scheduler: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    echo: Callable[[str], None] = print,
+    runner_factory: Callable[[ProtocolFile, str], Any] | None = None,
+    on_stored: Callable[[str, str], None] | None = None,
+    client: Any | None = None,
+) -> SweepResult:
+    """Run every cohort of ``plan`` into ``out_dir`` on Dask (module docstring).
+
+    The cluster is reached (``scheduler``) or started (``workers``
+    processes) before anything is written, so an unreachable scheduler
+    changes nothing. ``progress(done, total)`` counts participant tasks;
+    ``on_stored(cohort dir, code)`` is told after each participant's trials
+    are stored (tests use it). ``runner_factory`` is the dry-run's
+    (`study.runtime.dryrun.RunnerFactory`; default the simulated participant
+    in PyBullet); it is pickled to the workers. ``client``: a connected
+    `distributed.Client` to use instead (`dask_client` makes one).
+    """
+    from distributed import as_completed
+
+    from study.runtime import dryrun
+    from study.runtime.session import init_study
+
+    started = time.perf_counter()
+    out = Path(out_dir)
+    resumed = _check_folder(plan, out)
+    result = SweepResult(out, [], 0, resumed=resumed)
+    with (
+        contextlib.nullcontext(client)
+        if client is not None
+        else dask_client(scheduler, workers, echo)
+    ) as client:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sweep.toml").write_text(plan.sweep_text)
+        engines: dict[str, Engine] = {}
+        pending: list[tuple[CohortPlan, str]] = []
+        try:
+            for _cell, cohort in plan.cohorts:
+                folder = out / cohort.rel_dir
+                folder.mkdir(parents=True, exist_ok=True)
+                target = folder / "protocol.toml"
+                if not target.exists() or target.read_text() != cohort.protocol.toml_text:
+                    target.write_text(cohort.protocol.toml_text)
+                db = folder / "study.db"
+                url = storage.resolve_url(str(db))
+                if dryrun.has_study(url):
+                    dryrun.check_same_study(url, cohort.protocol)
+                else:
+                    init_study(str(db), cohort.protocol, allow_unbalanced=True, simulated=True)
+                engine = storage.open_engine(str(db))
+                engines[cohort.rel_dir] = engine
+                left = cohort_state(engine)
+                dryrun.write_traits(folder / "participants.json", cohort.protocol, list(left))
+                pending += [(cohort, code) for code, n in left.items() if n > 0]
+            _write_json(out / "manifest.json", plan.manifest(_complete(engines)))
+            total = len(pending)
+            result.tasks = total
+            echo(
+                f"sweep {plan.name}: {len(plan.cells)} cells x {plan.replicates} replicates,"
+                f" {total} participant tasks to run"
+                + (
+                    f" (resumed; {_n_done(engines)} participants already complete)"
+                    if resumed
+                    else ""
+                )
+            )
+            if progress is not None:
+                progress(0, total)
+            futures = {}
+            for cohort, code in pending:
+                future = client.submit(
+                    simulate_participant,
+                    cohort.protocol.toml_text,
+                    cohort.protocol.source_path,
+                    code,
+                    runner_factory,
+                    key=f"sweep-{plan.base.short_hash}-{cohort.rel_dir}-{code}-{cohort.protocol.short_hash}",
+                    pure=False,
+                )
+                futures[future] = (cohort, code)
+            done = 0
+            peak: float | None = None
+            try:
+                for future in as_completed(futures):
+                    cohort, code = futures[future]
+                    name = f"{cohort.rel_dir.removeprefix('cells/')} {code}"
+                    try:
+                        res: ParticipantResult = future.result()
+                    except Exception as e:  # KilledWorker after allowed-failures, a task error
+                        result.errors[name] = " ".join(f"{type(e).__name__}: {e}".split())
+                        echo(f"WARNING: {name}: {result.errors[name]}")
+                    else:
+                        result.trials_stored += store_participant(engines[cohort.rel_dir], res)
+                        result.worker_cpu_s += res.cpu_s
+                        if res.peak_rss_mib is not None:
+                            peak = max(peak or 0.0, res.peak_rss_mib)
+                        if res.error:
+                            result.errors[name] = res.error
+                            echo(f"WARNING: {name}: {res.error}")
+                        if on_stored is not None:
+                            on_stored(cohort.rel_dir, code)
+                    future.release()
+                    done += 1
+                    if progress is not None:
+                        progress(done, total)
+                    if _cohort_done(engines[cohort.rel_dir]):
+                        _write_json(out / "manifest.json", plan.manifest(_complete(engines)))
+            except BaseException:
+                client.cancel(list(futures))
+                raise
+            result.worker_peak_rss_mib = peak
+        finally:
+            with contextlib.suppress(Exception):
+                _write_json(out / "manifest.json", plan.manifest(_complete(engines)))
+            states = {rel: cohort_state(e) for rel, e in engines.items()}
+            for engine in engines.values():
+                engine.dispose()
+    for cell, cohort in plan.cohorts:
+        left = states.get(cohort.rel_dir, {})
+        n_done = sum(1 for n in left.values() if n == 0)
+        result.cohorts.append(
+            CohortOutcome(
+                cell.id,
+                cohort.replicate,
+                cohort.rel_dir,
+                cohort.participants,
+                n_done,
+                bool(left) and n_done == len(left),
+            )
+        )
+    result.wall_time_s = time.perf_counter() - started
+    return result
+
+
+def _cohort_done(engine: Engine) -> bool:
+    left = cohort_state(engine)
+    return bool(left) and all(n == 0 for n in left.values())
+
+
+def _complete(engines: Mapping[str, Engine]) -> dict[str, bool]:
+    return {rel: _cohort_done(e) for rel, e in engines.items()}
+
+
+def _n_done(engines: Mapping[str, Engine]) -> int:
+    return sum(sum(1 for n in cohort_state(e).values() if n == 0) for e in engines.values())
+
+
+def summary_lines(result: SweepResult) -> list[str]:
+    """The sweep's closing lines: cohorts complete, trials stored, failures."""
+    n = len(result.cohorts)
+    complete = sum(c.complete for c in result.cohorts)
+    lines = [
+        f"{complete} of {n} cohorts complete; {result.trials_stored} trials stored now"
+        f" in {result.wall_time_s:.0f} s ({result.tasks} participant tasks)",
+    ]
+    for c in result.cohorts:
+        if not c.complete:
+            lines.append(
+                f"  incomplete: {c.rel_dir} ({c.done} of {c.participants} participants done);"
+                " run the same command again to resume"
+            )
+    for name, why in result.errors.items():
+        lines.append(f"  failed: {name}: {why}")
+    return lines
+
+
+def sweep_cohort_dirs(out_dir: Path) -> Sequence[Path]:
+    """The cohort folders of the sweep in ``out_dir`` (from its manifest)."""
+    manifest = json.loads((out_dir / "manifest.json").read_text())
+    return [out_dir / c["dir"] for cell in manifest["cells"] for c in cell["cohorts"]]

@@ -1,0 +1,413 @@
+"""`study sweep`: sweep files, Dask execution, storage once, resume, and the same samples.
+
+The fast tests run the sweep machinery with the scripted runner
+(`tests/study/dryrun_faults.scripted`, no PyBullet); the slow ones run real
+simulated participants in PyBullet: a 2 cells x 2 replicates x 4
+participants x 1 set sweep through the CLI on a local cluster of 2
+workers, the same sweep on a real ``dask scheduler`` with two ``dask
+worker`` processes that the test starts on 127.0.0.1 (one of them killed
+mid-sweep), and a cohort of the sweep against ``study dry-run`` of the
+cohort's protocol file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from study.cli import app
+from study.errors import SweepError
+from study.runtime import sweep as sw
+from tests.study import dryrun_faults
+
+ROOT = Path(__file__).resolve().parents[2]
+PROTOCOL = ROOT / "protocols" / "ngsc_2020.toml"
+
+SWEEP = f"""
+name = "two-floors"
+protocol = "{PROTOCOL}"
+replicates = 2
+
+[fixed]
+"design.participants" = 4
+"design.sets" = 1
+
+[grid]
+"controllers.fisher.eigen_floor_per_m" = [0.5, 1.0]
+"""
+
+
+def write(tmp_path: Path, text: str = SWEEP, name: str = "sweep.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def completed_once(db: Path) -> tuple[int, int]:
+    """(completed trials, distinct (participant, schedule index) among them) in ``db``."""
+    with sqlite3.connect(db) as conn:
+        rows = conn.execute(
+            "SELECT participant_id, schedule_index FROM trials WHERE status = 'completed'"
+        ).fetchall()
+    return len(rows), len(set(rows))
+
+
+def scheduled(db: Path) -> int:
+    with sqlite3.connect(db) as conn:
+        return int(
+            conn.execute(
+                "SELECT COUNT(DISTINCT participant_id || '-' || schedule_index) FROM trials"
+            ).fetchone()[0]
+        )
+
+
+def sample_hash(db: Path) -> tuple[str, int]:
+    """The hash of every sample but ``loop_period_s`` and the row ids, in trial order."""
+    with sqlite3.connect(db) as conn:
+        columns = [
+            r[1]
+            for r in conn.execute("PRAGMA table_info(samples)")
+            if r[1] not in ("trial_id", "loop_period_s")
+        ]
+        rows = conn.execute(
+            f"SELECT p.code, t.schedule_index, t.attempt, {', '.join('s.' + c for c in columns)}"
+            " FROM samples s JOIN trials t ON t.id = s.trial_id"
+            " JOIN participants p ON p.id = t.participant_id"
+            " WHERE t.status = 'completed'"
+            " ORDER BY p.code, t.schedule_index, t.attempt, s.step"
+        )
+        h = hashlib.sha256()
+        n = 0
+        for row in rows:
+            h.update(repr(row).encode())
+            n += 1
+    return h.hexdigest(), n
+
+
+# --------------------------------------------------------------------------- sweep files
+
+
+def test_plan_cells_cohorts_and_seeds(tmp_path: Path) -> None:
+    plan = sw.load_sweep(write(tmp_path))
+    assert plan.name == "two-floors"
+    assert [c.id for c in plan.cells] == ["c00", "c01"]
+    assert [c.settings for c in plan.cells] == [
+        {"controllers.fisher.eigen_floor_per_m": 0.5},
+        {"controllers.fisher.eigen_floor_per_m": 1.0},
+    ]
+    seeds = [[co.seed for co in c.cohorts] for c in plan.cells]
+    assert seeds == [[2020, 2021], [2020, 2021]]
+    cohort = plan.cells[1].cohorts[1]
+    p = cohort.protocol.protocol
+    assert p.design.participants == 4 and p.design.sets == 1
+    assert p.controllers.fisher.eigen_floor_per_m == 1.0
+    assert cohort.rel_dir == "cells/c01/r01"
+    hashes = {co.protocol.hash for _, co in plan.cohorts}
+    assert len(hashes) == 4
+
+
+def test_nested_tables_and_two_fields(tmp_path: Path) -> None:
+    text = f"""
+protocol = "{PROTOCOL}"
+[grid.controllers.natural_gradient]
+speed_law = ["metric", "attenuate"]
+[grid.design]
+participants = [4, 8]
+"""
+    plan = sw.load_sweep(write(tmp_path, text, "laws.toml"))
+    assert plan.name == "laws" and plan.replicates == 1
+    assert len(plan.cells) == 4
+    assert plan.cells[3].settings == {
+        "controllers.natural_gradient.speed_law": "attenuate",
+        "design.participants": 8,
+    }
+    assert plan.cells[3].cohorts[0].participants == 8
+    manifest = plan.manifest()
+    assert manifest["grid"]["design.participants"] == [4, 8]
+    assert manifest["cells"][3]["cohorts"][0]["db"] == "cells/c03/r00/study.db"
+
+
+BAD_SWEEPS = [
+    ('[grid]\n"controllers.fisher.bogus" = [1, 2]\n', "bogus"),
+    ('[grid]\n"controllers.fisher.eigen_floor_per_m" = [-1.0, 1.0]\n', "eigen_floor_per_m"),
+    ('[grid]\n"design.participants" = [0]\n', "participants"),
+    ("[grid]\n", "grid is empty"),
+    ("replicates = 2\n", "grid is empty"),
+    ('[grid]\n"design.sets" = []\n', "non-empty list"),
+    ('[grid]\n"design.sets" = 2\n', "non-empty list"),
+    ('[grid]\n"design.sets" = [1, 1]\n', "repeats"),
+    ('[fixed]\n"design.sets" = 1\n[grid]\n"design.sets" = [1, 2]\n', "both"),
+    ('replicates = 0\n[grid]\n"design.sets" = [1]\n', "replicates"),
+    ('replicates = "two"\n[grid]\n"design.sets" = [1]\n', "replicates"),
+    ('speed = 3\n[grid]\n"design.sets" = [1]\n', "unknown key 'speed'"),
+    ('[grid]\n"seed.x" = [1]\n', "not a table"),
+    ('[grid]\n"design..sets" = [1]\n', "dotted"),
+    ('protocol = "missing.toml"\n[grid]\n"design.sets" = [1]\n', "base protocol"),
+    ("[grid\n", "TOML syntax"),
+]
+
+
+@pytest.mark.parametrize(("text", "needle"), BAD_SWEEPS)
+def test_bad_sweep_files_are_one_line(tmp_path: Path, text: str, needle: str) -> None:
+    if "protocol =" not in text and "[grid\n" not in text:
+        text = f'protocol = "{PROTOCOL}"\n' + text
+    path = write(tmp_path, text)
+    with pytest.raises(SweepError) as info:
+        sw.load_sweep(path)
+    assert needle in str(info.value)
+    assert "\n" not in str(info.value)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["sweep", str(path), "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0]
+    assert not out.exists()
+
+
+def test_missing_sweep_file(tmp_path: Path) -> None:
+    result = CliRunner().invoke(app, ["sweep", str(tmp_path / "nope.toml"), "--out", "x"])
+    assert result.exit_code == 2 and "no such sweep file" in result.output
+
+
+def test_unreachable_scheduler_is_one_line_and_writes_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(sw, "CONNECT_TIMEOUT_S", 2.0)
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "out"
+    result = CliRunner().invoke(
+        app,
+        [
+            "sweep",
+            str(write(tmp_path)),
+            "--out",
+            str(out),
+            "--scheduler",
+            f"tcp://127.0.0.1:{port}",
+        ],
+    )
+    assert result.exit_code == 1, result.output
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and "cannot reach the Dask scheduler" in lines[0], result.output
+    assert not out.exists()
+
+
+def test_another_sweep_in_the_folder_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "manifest.json").write_text(json.dumps({"format": 1, "name": "other", "grid": {}}))
+    plan = sw.load_sweep(write(tmp_path))
+    with pytest.raises(SweepError, match="holds another sweep"):
+        sw.run_sweep(plan, out, workers=1, runner_factory=dryrun_faults.scripted)
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x.txt").write_text("x")
+    with pytest.raises(SweepError, match="not empty"):
+        sw.run_sweep(plan, tmp_path / "full", workers=1, runner_factory=dryrun_faults.scripted)
+
+
+# --------------------------------------------------------------------------- on a local cluster
+
+
+def test_scripted_sweep_stores_every_trial_once_and_resumes(tmp_path: Path) -> None:
+    plan = sw.load_sweep(write(tmp_path))
+    out = tmp_path / "out"
+    stored: list[tuple[str, str]] = []
+
+    def stop_after_three(rel: str, code: str) -> None:
+        stored.append((rel, code))
+        if len(stored) == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sw.run_sweep(
+            plan, out, workers=2, runner_factory=dryrun_faults.scripted, on_stored=stop_after_three
+        )
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert [c["id"] for c in manifest["cells"]] == ["c00", "c01"]
+    assert not all(co["complete"] for c in manifest["cells"] for co in c["cohorts"])
+    first = {rel for rel, _ in stored}
+    result = sw.run_sweep(plan, out, workers=2, runner_factory=dryrun_faults.scripted)
+    assert result.resumed and result.complete and not result.errors
+    assert result.tasks == 16 - 3  # the three stored participants got no task
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert all(co["complete"] for c in manifest["cells"] for co in c["cohorts"])
+    for _cell, cohort in plan.cohorts:
+        db = out / cohort.rel_dir / "study.db"
+        n, distinct = completed_once(db)
+        assert n == distinct == scheduled(db) == 4 * 20, (cohort.rel_dir, n, distinct)
+        assert (out / cohort.rel_dir / "protocol.toml").read_text() == cohort.protocol.toml_text
+    assert first
+    again = sw.run_sweep(plan, out, workers=1, runner_factory=dryrun_faults.scripted)
+    assert again.tasks == 0 and again.trials_stored == 0 and again.complete
+
+
+def test_a_result_delivered_twice_is_stored_once(tmp_path: Path) -> None:
+    from study.record import database as storage
+    from study.runtime.session import init_study
+
+    plan = sw.load_sweep(write(tmp_path))
+    cohort = plan.cells[0].cohorts[0]
+    result = sw.simulate_participant(
+        cohort.protocol.toml_text, cohort.protocol.source_path, "S02", dryrun_faults.scripted
+    )
+    assert result.error is None and len(result.attempts) == 20
+    db = tmp_path / "cohort.db"
+    init_study(str(db), cohort.protocol, allow_unbalanced=True, simulated=True)
+    engine = storage.open_engine(str(db))
+    try:
+        assert sw.store_participant(engine, result) == 20
+        assert sw.store_participant(engine, result) == 0
+        assert sw.cohort_state(engine)["S02"] == 0
+        assert sw.cohort_state(engine)["S01"] == 20
+    finally:
+        engine.dispose()
+    assert completed_once(db) == (20, 20)
+    from study.record.verify import verify_database
+
+    report = verify_database(storage.resolve_url(str(db)))
+    assert report.ok, report
+
+
+# --------------------------------------------------------------------------- real trials
+
+
+@pytest.fixture(scope="module")
+def real_sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The 2 x 2 x 4 x 1 sweep through the CLI on a local cluster of 2 workers."""
+    tmp = tmp_path_factory.mktemp("sweep")
+    out = tmp / "out"
+    result = CliRunner().invoke(
+        app, ["sweep", str(write(tmp)), "--out", str(out), "--workers", "2", "--no-report"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "4 of 4 cohorts complete" in result.output
+    return out
+
+
+@pytest.mark.slow
+def test_real_sweep_through_the_cli(real_sweep: Path) -> None:
+    manifest = json.loads((real_sweep / "manifest.json").read_text())
+    cohorts = [co for c in manifest["cells"] for co in c["cohorts"]]
+    assert len(cohorts) == 4 and all(co["complete"] for co in cohorts)
+    for co in cohorts:
+        db = real_sweep / co["db"]
+        n, distinct = completed_once(db)
+        assert n == distinct == 80
+        with sqlite3.connect(db) as conn:
+            runners = conn.execute("SELECT DISTINCT runner FROM trials").fetchall()
+            hosts = conn.execute("SELECT COUNT(*) FROM trials WHERE pid IS NULL").fetchone()
+        assert runners == [("simulated",)] and hosts == (0,)
+    # the cells differ (another eigenvalue floor), the replicates too (another seed)
+    hashes = {sample_hash(real_sweep / co["db"])[0] for co in cohorts}
+    assert len(hashes) == 4
+
+
+@pytest.mark.slow
+def test_a_sweep_cohort_is_the_dry_run_of_its_protocol(real_sweep: Path, tmp_path: Path) -> None:
+    from study.config.protocol import load_protocol
+    from study.runtime.dryrun import dry_run
+
+    cohort = real_sweep / "cells" / "c01" / "r01"
+    result = dry_run(
+        load_protocol(cohort / "protocol.toml"),
+        tmp_path / "dry",
+        workers=2,
+        analyze=False,
+        echo=lambda _m: None,
+    )
+    assert result.completed == result.scheduled == 80
+    ours, n = sample_hash(cohort / "study.db")
+    theirs, m = sample_hash(tmp_path / "dry" / "study.db")
+    assert n == m > 10_000
+    assert ours == theirs
+
+
+def _start(cmd: list[str], log: Path) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen(
+        cmd, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env, start_new_session=True
+    )
+
+
+def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=10)
+
+
+@pytest.mark.slow
+def test_real_scheduler_two_workers_one_killed(tmp_path: Path, real_sweep: Path) -> None:
+    dask = Path(sys.executable).parent / "dask"
+    info = tmp_path / "scheduler.json"
+    procs = [
+        _start(
+            [
+                str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0",
+                "--no-dashboard", "--scheduler-file", str(info),
+            ],
+            tmp_path / "scheduler.log",
+        )
+    ]  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        while not info.exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        address = json.loads(info.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        for i in range(2):
+            procs.append(
+                _start(
+                    [
+                        str(dask), "worker", "--scheduler-file", str(info), "--nthreads", "1",
+                        "--no-nanny", "--no-dashboard", "--host", "127.0.0.1", "--name", f"w{i}",
+                    ],
+                    tmp_path / f"worker{i}.log",
+                )
+            )  # fmt: skip
+        from distributed import Client
+
+        with Client(address, timeout=30) as client:
+            client.wait_for_workers(2, timeout=60)
+        plan = sw.load_sweep(write(tmp_path))
+        killed: list[int] = []
+
+        def kill_one(_rel: str, _code: str) -> None:
+            if not killed:  # mid-sweep: after the first participant is stored
+                victim = procs[1]
+                os.killpg(victim.pid, signal.SIGKILL)
+                killed.append(victim.pid)
+
+        out = tmp_path / "out"
+        result = sw.run_sweep(plan, out, scheduler=address, on_stored=kill_one, echo=print)
+        assert killed and procs[1].wait(timeout=10) == -signal.SIGKILL
+        assert result.complete and not result.errors, result.errors
+        for _cell, cohort in plan.cohorts:
+            db = out / cohort.rel_dir / "study.db"
+            n, distinct = completed_once(db)
+            assert n == distinct == 80
+            # the same samples as the local cluster's sweep
+            assert sample_hash(db) == sample_hash(real_sweep / cohort.rel_dir / "study.db")
+    finally:
+        _stop(procs)
