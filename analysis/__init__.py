@@ -10,6 +10,10 @@ Reads the database only (any SQLAlchemy URL), never the simulator.
 - `analysis.tables`, `analysis.figures`: Table I, the Safety table, boxplots, trajectories.
 - `analysis.report`: `analyze(db_url, out_dir, ...)`, which writes everything.
 - `analysis.cli`: `analyze_command`, the ``study analyze`` command.
+- `analysis.sweep`: `sweep_report(sweep_dir)`, the report of a ``study sweep`` folder (Table I
+  per cell, effect sizes and p across the grid, the paper's orderings).
+- `analysis.power`: power curves against the number of participants (``study power``), from a
+  sweep's replicate cohorts or from a model fitted to a database.
 - `analysis.synthetic`: made-up databases with the schema, for tests and benchmarks.
 
 May import: `study.record.schema` (the database's tables, which imports only

@@ -5,6 +5,7 @@
 - `data`: ``export``, ``analyze``;
 - `simulate`: ``dry-run``;
 - `sweep_cmd`: ``sweep``, ``sweep-report`` (simulated cohorts over a grid, on Dask);
+- `power_cmd`: ``power`` (power curves and the preregistration's sample size);
 - `devices_cmd`: ``devices``;
 - `station`: ``check-station``;
 - `policy`: ``train-policy``, ``policy-figures`` (`train_policy`, `policy_figures`);
@@ -86,3 +87,4 @@ for group in (plan.app, session.app, data.app, simulate.app, devices_cmd.app, po
 app.add_typer(station.app)
 app.add_typer(__import__("study.cli.storage_cmd", fromlist=["app"]).app)  # verify, recover-unsaved
 app.add_typer(__import__("study.cli.sweep_cmd", fromlist=["app"]).app)  # sweep, sweep-report
+app.add_typer(__import__("study.cli.power_cmd", fromlist=["app"]).app)  # power
