@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 import ngsc
-from ngsc.network import load_policy
+from ngsc.inference import load_policy
 from ngsc.policy import RobotPolicy
 from study.devices.base import DeviceAction
 from study.devices.scripted import GoalSeeker, ScriptedDevice

@@ -31,26 +31,36 @@ samples, the value term on the first ``value_batch`` samples of each batch
 (the decoder costs more than the rest of the network, and the heatmap
 depends only on the obstacle and goal, which repeat across many samples).
 
-**Inference** (`NetworkPolicy`) needs only the trunk and the action head.
-Their weights are copied into float32 numpy arrays and evaluated with plain
-matrix products, which for the ~150 states of an NG step is faster than a
-torch call (per-operator overhead) and leaves torch's global thread setting
-alone (see ``benchmarks/ngsc_network_step.py``). Like any numpy code, it
-wants ``OPENBLAS_NUM_THREADS=1`` in a loop that runs beside other work:
-threaded BLAS on matrices this small only adds contention.
+**Inference** needs only the trunk and the action head, evaluated with
+numpy in `ngsc.inference` (which imports neither torch nor this module, so
+that a process that only runs trials never loads them). `NetworkPolicy` here
+is `ngsc.inference.NetworkPolicy` built from a torch `PolicyNetwork` (kept
+as its ``network``): the same float32 arrays, the same actions to the bit.
 
 **Weights files** hold a plain dictionary (`FORMAT`, `FORMAT_VERSION`, the
 architecture, the state dict of tensors, and metadata) written by
 ``torch.save`` and read back with ``torch.load(weights_only=True)``, so
 loading runs no pickled code. `load_policy` checks the format, version,
 architecture and every tensor's shape, and names the file in its error.
+`export_inference_weights` writes the numpy inference file beside a weights
+file (``policy.pt`` -> ``policy.npz``, with the SHA-256 of the ``.pt``, so
+a stale export is refused; ``study train-policy`` writes both).
 The weights trained by ``study train-policy`` ship in ``ngsc/weights/``
-(`load_default_policy`).
+(`load_default_policy` here reads ``policy.pt`` with torch;
+`ngsc.inference.load_default_policy` reads ``policy.npz`` without it).
+
+Example::
+
+    from ngsc.network import export_inference_weights, load_policy
+    policy = load_policy("policy.pt")          # torch; policy.network is the module
+    export_inference_weights("policy.pt")      # writes policy.npz beside it
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import io
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
@@ -63,25 +73,22 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
+from ngsc import inference
 from ngsc.errors import InvalidParameterError, WeightsError
 from ngsc.geometry import OBSTACLE_RADIUS_M
-from ngsc.policy import STATE_DIM, check_states
+from ngsc.inference import N_INPUT_FEATURES
+from ngsc.policy import STATE_DIM
 from ngsc.trajopt import Demonstration
 from ngsc.types import FloatArray
 
 FORMAT = "ngsc-policy-weights"
 FORMAT_VERSION = 1
 DEFAULT_WEIGHTS = "policy.pt"
-N_INPUT_FEATURES = 14
-#: gain of the sharpened side feature clip(k sin, -1, 1)
-_SIDE_GAIN = 8.0
-#: length scale of the obstacle proximity feature exp(-clearance / l)
-_PROXIMITY_M = 0.03
-#: state columns of the table-frame features: gripper, goal, obstacle
-_TABLE_COLUMNS = [0, 1, 6, 7, 4, 5]
-#: table centre and half size (m): the scale of the network's inputs
-_CENTRE_M = 0.25
-_SCALE_M = 0.25
+# the input features' constants are inference's (one definition for both)
+_SIDE_GAIN = inference.SIDE_GAIN
+_PROXIMITY_M = inference.PROXIMITY_M
+_CENTRE_M = inference.CENTRE_M
+_SCALE_M = inference.SCALE_M
 
 
 @dataclass(frozen=True)
@@ -209,61 +216,24 @@ class PolicyNetwork(nn.Module):
         return out
 
 
-class NetworkPolicy:
-    """A `RobotPolicy` (batched) that evaluates a `PolicyNetwork`'s action with numpy.
+def network_layers(network: PolicyNetwork) -> list[inference.Layer]:
+    """The trunk's linear layers and the action head as float32 (weight (out, in), bias) arrays."""
+    trunk = [m for m in network.trunk if isinstance(m, nn.Linear)]
+    return [
+        (m.weight.detach().float().numpy().copy(), m.bias.detach().float().numpy().copy())
+        for m in [*trunk, network.action_head]
+    ]
+
+
+class NetworkPolicy(inference.NetworkPolicy):
+    """`ngsc.inference.NetworkPolicy` of a torch `PolicyNetwork`, which it keeps as ``network``.
 
     ``metadata`` is what the weights file said about its training.
     """
 
     def __init__(self, network: PolicyNetwork, metadata: Mapping[str, Any] | None = None) -> None:
         self.network = network
-        self.metadata: dict[str, Any] = dict(metadata or {})
-        trunk = [m for m in network.trunk if isinstance(m, nn.Linear)]
-        self._layers = [
-            (m.weight.detach().float().numpy().T.copy(), m.bias.detach().float().numpy().copy())
-            for m in [*trunk, network.action_head]
-        ]
-
-    def actions(self, states: FloatArray) -> FloatArray:
-        s = check_states(states)
-        # `input_features` on 1-D columns: this runs inside every NG step,
-        # where a handful of (N, 2) temporaries cost as much as a layer.
-        px, py = s[:, 0], s[:, 1]
-        gx, gy = s[:, 6] - px, s[:, 7] - py
-        d_goal = np.hypot(gx, gy)
-        inv = 1.0 / (d_goal + 1e-6)
-        ex, ey = gx * inv, gy * inv  # e; the normal n is (-ey, ex)
-        ox, oy = s[:, 4] - px, s[:, 5] - py
-        d_obs = np.hypot(ox, oy)
-        o_perp = oy * ex - ox * ey
-        x = np.empty((N_INPUT_FEATURES, s.shape[0]), dtype=np.float32)
-        x[0] = (ox * ex + oy * ey) / _SCALE_M
-        x[1] = o_perp / _SCALE_M
-        x[2] = d_goal / _SCALE_M
-        x[3] = d_obs / _SCALE_M
-        x[4] = np.exp((OBSTACLE_RADIUS_M - d_obs) / _PROXIMITY_M)
-        x[5] = np.clip(_SIDE_GAIN * o_perp / (d_obs + 1e-6), -1.0, 1.0)
-        x[6:12] = ((s[:, _TABLE_COLUMNS] - _CENTRE_M) / _SCALE_M).T
-        x[12] = s[:, 2] * ex + s[:, 3] * ey
-        x[13] = s[:, 3] * ex - s[:, 2] * ey
-        # float32 like the trained weights; SiLU as x (1 + tanh(x / 2)) / 2,
-        # which numpy evaluates faster than x / (1 + exp(-x)).
-        h = x.T
-        *hidden, (w_out, b_out) = self._layers
-        for w, b in hidden:
-            h = h @ w
-            h += b
-            h *= 0.5 + 0.5 * np.tanh(0.5 * h)
-        head = (h @ w_out + b_out).astype(np.float64)
-        out = np.empty((s.shape[0], 4))
-        for k in (0, 2):
-            a, c = head[:, k], head[:, k + 1]
-            vx = a * ex - c * ey
-            vy = a * ey + c * ex
-            inv = 1.0 / np.maximum(np.hypot(vx, vy), 1e-9)
-            out[:, k] = vx * inv
-            out[:, k + 1] = vy * inv
-        return out
+        super().__init__(network_layers(network), metadata)
 
 
 # ----------------------------------------------------------------------------- data
@@ -536,19 +506,58 @@ def load_policy(path: str | Path) -> NetworkPolicy:
     not readable, or does not match this network (format, version,
     architecture, tensor shapes).
     """
-    path = Path(path)
+    return _read_weights(Path(path))[0]
+
+
+def _read_weights(path: Path) -> tuple[NetworkPolicy, str]:
+    """The policy in the weights file at ``path`` and the SHA-256 of the bytes it was read from."""
     if not path.is_file():
         raise WeightsError(
             f"policy weights file {path} does not exist; train one with `study train-policy`"
         )
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        data = path.read_bytes()
+    except OSError as e:
+        raise WeightsError(f"policy weights file {path} is not readable ({e.strerror})") from e
+    try:
+        payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises RuntimeError, EOFError, UnpicklingError, ...
         raise WeightsError(
             f"policy weights file {path} is truncated or not a torch weights file"
             f" ({str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__})"
         ) from e
-    return policy_from_payload(payload, str(path))
+    return policy_from_payload(payload, str(path)), hashlib.sha256(data).hexdigest()
+
+
+def inference_path(path: str | Path) -> Path:
+    """The numpy inference file of the weights file at ``path``: the same name, ``.npz``."""
+    return Path(path).with_suffix(".npz")
+
+
+def export_inference_weights(path: str | Path) -> Path:
+    """Write the numpy inference file (`ngsc.inference`) of the weights file at ``path``; its path.
+
+    The file goes beside the weights file (`inference_path`), with the
+    SHA-256 of the bytes read, so that `ngsc.inference.load_policy` refuses
+    it once the weights file changes. Raises `WeightsError` like
+    `load_policy`.
+    """
+    path = Path(path)
+    if inference_path(path) == path:
+        raise WeightsError(f"{path}: a weights file cannot end in .npz (its inference file does)")
+    policy, sha256 = _read_weights(path)
+    arrays: dict[str, inference.Float32Array] = {}
+    for name, (weight, bias) in zip(inference.LAYERS, network_layers(policy.network), strict=True):
+        arrays[f"{name}.weight"] = weight
+        arrays[f"{name}.bias"] = bias
+    return inference.write_inference_weights(
+        inference_path(path),
+        arrays,
+        asdict(policy.network.config),
+        policy.metadata,
+        path,
+        sha256,
+    )
 
 
 def default_weights_path() -> Path:
@@ -558,9 +567,11 @@ def default_weights_path() -> Path:
 
 @functools.cache
 def load_default_policy() -> NetworkPolicy:
-    """The network policy trained and shipped with the package (offline).
+    """The network policy trained and shipped with the package (offline), with its torch module.
 
     Loaded once per process and shared: `NetworkPolicy.actions` is a pure
     function of its input, so every controller can use the same instance.
+    What runs trials uses `ngsc.inference.load_default_policy` instead (the
+    same actions, without torch).
     """
     return load_policy(default_weights_path())

@@ -9,7 +9,13 @@ The pipeline (`train_policy_weights`):
    (obstacle, goal) pair;
 3. the network (`ngsc.network`) is trained with the multi-loss;
 4. the weights and their metadata (seed, data size, final losses, version)
-   are written to ``--out``.
+   are written to ``--out`` (torch), its metadata to ``<out>.json``, and the
+   numpy inference file that trials read (`ngsc.inference`) beside it, with
+   the ``.npz`` suffix.
+
+``--export-only`` writes only the inference file, from the weights already
+at ``--out`` (after a weights file was replaced by hand, whose old export
+`ngsc.inference.load_policy` now refuses as stale).
 
 Everything follows from ``--seed``: the same seed on the same machine gives
 the same losses. Register it in the main CLI with
@@ -22,6 +28,10 @@ Example (the shipped weights; about 4 minutes on an idle 2-core machine)::
 A quick run::
 
     study train-policy --seed 1 --environments 20 --epochs 2 --out /tmp/policy.pt
+
+The shipped inference file again, from the shipped weights::
+
+    study train-policy --export-only --out ngsc/weights/policy.pt
 """
 
 from __future__ import annotations
@@ -170,7 +180,12 @@ def _jsonable(value: Any) -> Any:
 
 
 def write_weights(path: Path, result: PipelineResult) -> int:
-    """Write the weights file and ``<path>.json`` (its metadata, to read); its size in bytes."""
+    """Write the weights file, ``<path>.json`` (its metadata, to read) and its inference file.
+
+    Returns the weights file's size in bytes. The inference file
+    (`ngsc.network.export_inference_weights`) is exported from the file just
+    written, so it holds exactly what a later `ngsc.network.load_policy` reads.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(network.weights_payload(result.network, result.metadata), tmp)
@@ -178,6 +193,7 @@ def write_weights(path: Path, result: PipelineResult) -> int:
     path.with_suffix(path.suffix + ".json").write_text(
         json.dumps(result.metadata, indent=2, sort_keys=True) + "\n"
     )
+    network.export_inference_weights(path)
     return path.stat().st_size
 
 
@@ -220,13 +236,30 @@ def train_policy(
     workers: Annotated[
         int, typer.Option("--workers", min=1, help="Processes for the demonstrations.")
     ] = 1,
+    export_only: Annotated[
+        bool,
+        typer.Option(
+            "--export-only",
+            help="Train nothing: write the numpy inference file (.npz) of the weights at --out.",
+        ),
+    ] = False,
 ) -> None:
     """Generate demonstrations, learn V(s) by MaxEnt IOC, train the policy network.
 
-    Reproducible from the seed; writes the weights and a .json of their metadata.
+    Reproducible from the seed; writes the weights, a .json of their metadata and the
+    numpy inference file (.npz) that trials read.
 
     Example: study train-policy --seed 0 --workers 2 --out ngsc/weights/policy.pt
     """
+    if network.inference_path(out) == out:
+        fail(f"--out {out}: the weights file cannot end in .npz (its inference file does)", 2)
+    if export_only:
+        try:
+            written = network.export_inference_weights(out)
+        except (ngsc.Error, OSError) as e:
+            fail(f"train-policy --export-only failed: {e}")
+        typer.echo(f"wrote {written} from {out}")
+        return
     console = Console(stderr=True, highlight=False, soft_wrap=True)
     params = PipelineParams(
         n_environments=environments,
@@ -243,6 +276,7 @@ def train_policy(
         fail(f"train-policy failed: {e}")
     losses = ", ".join(f"{k} {v:.6f}" for k, v in result.metadata["final_losses"].items())
     typer.echo(
-        f"wrote {out} ({size / 1e6:.2f} MB): {result.metadata['n_demonstrations']} demonstrations,"
+        f"wrote {out} ({size / 1e6:.2f} MB) and {network.inference_path(out)}:"
+        f" {result.metadata['n_demonstrations']} demonstrations,"
         f" {result.metadata['n_samples']} samples; final losses: {losses}"
     )

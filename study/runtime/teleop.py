@@ -76,8 +76,9 @@ DEVICES: tuple[str, ...] = ("joystick", "keyboard", "scripted")
 def make_policy(kind: str, warn: Callable[[str], None] | None = None) -> tuple[RobotPolicy, str]:
     """The robot policy for ``TrialSpec.robot_policy`` and the name of what was used.
 
-    ``"network"`` loads the trained network from `ngsc.network`; while that
-    module (or its weights) is missing it falls back to
+    ``"network"`` loads the trained network with `ngsc.inference` (numpy: a
+    process that runs trials never imports torch or the training code);
+    while its weights are missing or stale it falls back to
     `ngsc.AnalyticExpert` and says so through ``warn``, and the name
     returned is ``"analytic (network unavailable: ...)"``, which each trial
     records.
@@ -87,9 +88,9 @@ def make_policy(kind: str, warn: Callable[[str], None] | None = None) -> tuple[R
     if kind != "network":
         raise Error(f"robot_policy must be 'network' or 'analytic', got {kind!r}")
     try:
-        from ngsc import network
+        from ngsc import inference
 
-        return network.load_default_policy(), "network"
+        return inference.load_default_policy(), "network"
     except (ImportError, AttributeError, OSError, ngsc.Error) as e:
         why = f"{type(e).__name__}: {e}"
         name = f"analytic (network unavailable: {why})"

@@ -127,7 +127,7 @@ and ``env.unwrapped.task_environment`` its environment.
 **Robot policy.** NG and LB consult one: ``robot_policy="analytic"``
 (default, `ngsc.policy.AnalyticExpert`, fast, no torch), ``"network"``
 (the network shipped in `ngsc/weights`, the paper protocol's
-``robot_policy``; needs torch), or any `ngsc.policy.RobotPolicy`. DC and
+``robot_policy``; numpy, `ngsc.inference`), or any `ngsc.policy.RobotPolicy`. DC and
 OA ignore it. ``controller_params`` (`ngsc.ControllerParams`, the
 protocol's ``[controllers]``) defaults to ``ControllerParams()``.
 
@@ -283,7 +283,7 @@ def _resolve_policy(robot_policy: object) -> RobotPolicy:
         if robot_policy == "analytic":
             return AnalyticExpert()
         if robot_policy == "network":
-            from ngsc.network import load_default_policy
+            from ngsc.inference import load_default_policy
 
             return load_default_policy()
         raise InvalidParameterError(

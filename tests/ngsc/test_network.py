@@ -1,4 +1,7 @@
-"""Tests of the policy network, its training and its weights files (ngsc.network)."""
+"""Tests of the policy network, its training and its weights files (ngsc.network).
+
+The numpy inference and its files are tested in test_inference.py.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from ngsc import inference
 from ngsc.network import (
     FORMAT_VERSION,
     NetworkConfig,
@@ -18,6 +22,7 @@ from ngsc.network import (
     WeightsError,
     build_dataset,
     default_weights_path,
+    export_inference_weights,
     load_default_policy,
     load_policy,
     train_network,
@@ -93,6 +98,20 @@ def test_weights_round_trip(tmp_path: Path, small_data: PolicyDataset) -> None:
     assert policy.metadata == {"seed": 0}
 
 
+def test_a_trained_network_exports_to_the_same_numpy_policy(
+    tmp_path: Path, small_data: PolicyDataset
+) -> None:
+    net = train_network(small_data, 0, QUICK).network
+    path = tmp_path / "w.pt"
+    torch.save(weights_payload(net, {"seed": 0, "note": "quick"}), path)
+    policy = inference.load_policy(export_inference_weights(path))
+    assert type(policy) is inference.NetworkPolicy
+    assert policy.metadata == {"seed": 0, "note": "quick"}
+    for n in (1, 2, 30):
+        states = _states(n, seed=n)
+        assert policy.actions(states).tobytes() == NetworkPolicy(net).actions(states).tobytes()
+
+
 def test_missing_weights_file_names_the_file(tmp_path: Path) -> None:
     path = tmp_path / "nothing.pt"
     with pytest.raises(WeightsError, match=r"nothing\.pt does not exist"):
@@ -140,3 +159,5 @@ def test_shipped_weights_load_offline_and_are_small() -> None:
         assert key in meta
     out = policy.actions(_states(10))
     assert out.shape == (10, 4) and np.all(np.isfinite(out))
+    assert isinstance(policy, inference.NetworkPolicy)
+    assert isinstance(policy.network, PolicyNetwork)

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from ngsc import inference
 from ngsc.network import load_policy
 from study.cli import policy_figures, train_policy
 
@@ -37,6 +38,8 @@ def test_quick_training_writes_loadable_weights_with_metadata(tmp_path: Path) ->
     assert meta["n_samples"] > 0 and set(meta["final_losses"]) >= {"action", "approach", "value"}
     assert meta["ioc_log_likelihood_learned"] > meta["ioc_log_likelihood_uniform"]
     assert json.loads(out.with_suffix(".pt.json").read_text())["seed"] == 1
+    # the numpy inference file beside it, what trials read
+    assert inference.load_policy(out.with_suffix(".npz")).metadata == meta
     # the same seed gives the same losses
     again = tmp_path / "again.pt"
     assert CliRunner().invoke(train_policy.app, ["--out", str(again), *QUICK]).exit_code == 0
@@ -62,6 +65,23 @@ def test_unwritable_output_fails_with_a_clear_message(tmp_path: Path) -> None:
     result = CliRunner().invoke(train_policy.app, args)
     assert result.exit_code == 1
     assert "train-policy failed" in result.output
+
+
+def test_export_only_writes_the_inference_file_of_existing_weights(tmp_path: Path) -> None:
+    from ngsc.network import default_weights_path
+
+    out = tmp_path / "policy.pt"
+    out.write_bytes(default_weights_path().read_bytes())
+    result = CliRunner().invoke(train_policy.app, ["--export-only", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert f"wrote {out.with_suffix('.npz')} from {out}" in result.output
+    assert inference.load_policy(out).metadata == load_policy(out).metadata
+    missing = CliRunner().invoke(
+        train_policy.app, ["--export-only", "--out", str(tmp_path / "none.pt")]
+    )
+    assert missing.exit_code == 1 and "none.pt does not exist" in missing.output
+    npz = CliRunner().invoke(train_policy.app, ["--out", str(tmp_path / "w.npz")])
+    assert npz.exit_code == 2 and "cannot end in .npz" in npz.output
 
 
 def test_bad_option_is_a_usage_error() -> None:

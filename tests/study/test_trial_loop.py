@@ -244,16 +244,16 @@ def test_session_with_the_pybullet_runner_stores_samples_and_events(tmp_path: Pa
 
 
 def test_policy_choice_falls_back_to_the_analytic_expert_with_a_message(monkeypatch) -> None:
-    from ngsc import network
+    from ngsc import inference
 
-    if network.default_weights_path().exists():
+    if inference.default_inference_path().exists():
         policy, name = make_policy("network")
         assert name == "network" and not isinstance(policy, ngsc.AnalyticExpert)
 
     def missing():
-        raise ngsc.errors.WeightsError("policy weights file x does not exist")
+        raise ngsc.errors.WeightsError("policy inference file x does not exist")
 
-    monkeypatch.setattr(network, "load_default_policy", missing)
+    monkeypatch.setattr(inference, "load_default_policy", missing)
     messages: list[str] = []
     policy, name = make_policy("network", warn=messages.append)
     assert isinstance(policy, ngsc.AnalyticExpert) and name.startswith("analytic")
