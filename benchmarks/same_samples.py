@@ -39,29 +39,17 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from study.record.verify import sample_digest  # noqa: E402
 
 _CLI = "import sys; from study.cli import app; sys.argv[0] = 'study'; app()"
 
 
 def sample_hash(db: Path) -> tuple[str, str, int]:
     """(samples' hash, trials' and events' hash, number of samples) of the dry-run in ``db``."""
+    samples, n = sample_digest(db, completed_only=False)
     with sqlite3.connect(db) as conn:
-        columns = [
-            r[1]
-            for r in conn.execute("PRAGMA table_info(samples)")
-            if r[1] not in ("trial_id", "loop_period_s")
-        ]
-        rows = conn.execute(
-            f"SELECT p.code, t.schedule_index, t.attempt, {', '.join('s.' + c for c in columns)}"
-            " FROM samples s JOIN trials t ON t.id = s.trial_id"
-            " JOIN participants p ON p.id = t.participant_id"
-            " ORDER BY p.code, t.schedule_index, t.attempt, s.step"
-        )
-        h = hashlib.sha256()
-        n = 0
-        for row in rows:
-            h.update(repr(row).encode())
-            n += 1
         trials = conn.execute(
             "SELECT p.code, t.schedule_index, t.attempt, t.status, t.outcome, t.duration_s,"
             " t.n_samples, e.t_s, e.kind, e.detail FROM trials t"
@@ -72,7 +60,7 @@ def sample_hash(db: Path) -> tuple[str, str, int]:
         g = hashlib.sha256()
         for row in trials:
             g.update(repr(row).encode())
-    return h.hexdigest(), g.hexdigest(), n
+    return samples, g.hexdigest(), n
 
 
 def run_tree(

@@ -26,36 +26,13 @@ and every database write. It prints, per repeat:
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
-import sqlite3
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def sample_hash(db: Path) -> tuple[str, int]:
-    with sqlite3.connect(db) as conn:
-        columns = [
-            r[1]
-            for r in conn.execute("PRAGMA table_info(samples)")
-            if r[1] not in ("trial_id", "loop_period_s")
-        ]
-        rows = conn.execute(
-            f"SELECT p.code, t.schedule_index, {', '.join('s.' + c for c in columns)}"
-            " FROM samples s JOIN trials t ON t.id = s.trial_id"
-            " JOIN participants p ON p.id = t.participant_id WHERE t.status = 'completed'"
-            " ORDER BY p.code, t.schedule_index, t.attempt, s.step"
-        )
-        h = hashlib.sha256()
-        n = 0
-        for row in rows:
-            h.update(repr(row).encode())
-            n += 1
-    return h.hexdigest(), n
 
 
 def main() -> None:
@@ -66,6 +43,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from study.config.protocol import load_protocol
+    from study.record.verify import sample_digest as sample_hash
     from study.runtime.dryrun import dry_run
     from study.runtime.sweep import load_sweep, run_sweep
 

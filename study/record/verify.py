@@ -26,6 +26,7 @@ Example::
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass
 
@@ -80,3 +81,37 @@ def verify_database(url: str | os.PathLike[str]) -> VerifyReport:
         return VerifyReport(database.db_argument(engine), check.trials_checked, check.problems)
     finally:
         engine.dispose()
+
+
+def sample_digest(db: str | os.PathLike[str], *, completed_only: bool = True) -> tuple[str, int]:
+    """(SHA-256, rows) of a database's samples: do two databases hold the same trials?
+
+    Every sample column but ``trial_id`` (a row id) and ``loop_period_s`` (the
+    measured wall-clock period), in (participant code, schedule index,
+    attempt, step) order, of the completed attempts (``completed_only``) or
+    of all. Two dry-runs of one protocol, or a sweep's cohort and the
+    dry-run of its protocol file, give the same digest.
+    """
+    from sqlalchemy import text
+
+    from study.record.schema import SAMPLE_COLUMN_NAMES
+
+    columns = [c for c in SAMPLE_COLUMN_NAMES if c not in ("trial_id", "loop_period_s")]
+    query = (
+        f"SELECT p.code, t.schedule_index, t.attempt, {', '.join('s.' + c for c in columns)}"
+        " FROM samples s JOIN trials t ON t.id = s.trial_id"
+        " JOIN participants p ON p.id = t.participant_id"
+        + (" WHERE t.status = 'completed'" if completed_only else "")
+        + " ORDER BY p.code, t.schedule_index, t.attempt, s.step"
+    )
+    engine = database.open_engine(db)
+    h = hashlib.sha256()
+    n = 0
+    try:
+        with engine.connect() as conn:
+            for row in conn.execute(text(query)):
+                h.update(repr(tuple(row)).encode())
+                n += 1
+    finally:
+        engine.dispose()
+    return h.hexdigest(), n

@@ -13,7 +13,6 @@ cohort's protocol file.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import signal
@@ -29,6 +28,7 @@ from typer.testing import CliRunner
 
 from study.cli import app
 from study.errors import SweepError
+from study.record.verify import sample_digest
 from study.runtime import sweep as sw
 from tests.study import dryrun_faults
 
@@ -74,26 +74,8 @@ def scheduled(db: Path) -> int:
 
 
 def sample_hash(db: Path) -> tuple[str, int]:
-    """The hash of every sample but ``loop_period_s`` and the row ids, in trial order."""
-    with sqlite3.connect(db) as conn:
-        columns = [
-            r[1]
-            for r in conn.execute("PRAGMA table_info(samples)")
-            if r[1] not in ("trial_id", "loop_period_s")
-        ]
-        rows = conn.execute(
-            f"SELECT p.code, t.schedule_index, t.attempt, {', '.join('s.' + c for c in columns)}"
-            " FROM samples s JOIN trials t ON t.id = s.trial_id"
-            " JOIN participants p ON p.id = t.participant_id"
-            " WHERE t.status = 'completed'"
-            " ORDER BY p.code, t.schedule_index, t.attempt, s.step"
-        )
-        h = hashlib.sha256()
-        n = 0
-        for row in rows:
-            h.update(repr(row).encode())
-            n += 1
-    return h.hexdigest(), n
+    """The digest of the completed trials' samples (`study.record.verify.sample_digest`)."""
+    return sample_digest(db)
 
 
 # --------------------------------------------------------------------------- sweep files
