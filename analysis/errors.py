@@ -21,5 +21,9 @@ class InvalidOptionError(Error, ValueError):
     """An analysis option (exclusion, policy name) is malformed or unknown."""
 
 
+class ManifestError(InvalidOptionError):
+    """A sweep's manifest.json is missing or malformed."""
+
+
 class AnalysisWarning(UserWarning):
     """Something the reader of the report must know about (missing cells, exclusions)."""

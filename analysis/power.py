@@ -9,7 +9,8 @@ the probability that its p falls below alpha. Two routes estimate it for
 each participant count n:
 
 (a) **From a sweep** (`sweep_power`): replicate cohorts of a ``study sweep``
-    over ``design.participants`` (`read_sweep` reads its manifest.json).
+    over ``design.participants`` (`read_sweep` reads its manifest.json with
+    `analysis.sweep.read_manifest`, the one reader of the layout).
     Every complete cohort's database is analysed as ``study analyze`` would
     (`analyse_cohort`: `analysis.stats.rm_anova` and `analysis.stats.pairwise`,
     which are pingouin); the power at n is the share of complete cohorts of n
@@ -79,7 +80,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
-import json
 import math
 import time
 import warnings
@@ -96,7 +96,8 @@ from scipy import special
 from analysis.errors import InvalidOptionError, NoDataError
 from analysis.load import load_study
 from analysis.metrics import METRIC_LABELS, METRIC_LONG_NAMES, METRIC_UNITS, METRICS, trial_metrics
-from analysis.report import METHOD_ORDER, SLOW_FRACTION, check_schema_version
+from analysis.report import SLOW_FRACTION, check_schema_version, method_levels
+from analysis.sweep import MANIFEST_NAME, SweepCohort, SweepManifest, read_manifest, settings_label
 
 #: the omnibus test of the study (the decision): the GG-corrected rm-ANOVA
 ANOVA_GG = "anova_gg"
@@ -130,13 +131,6 @@ Progress = Callable[[int], None]
 def contrast_name(a: str, b: str) -> str:
     """The test name of the pairwise contrast of methods ``a`` and ``b``: ``'DC-NG'``."""
     return f"{a}-{b}"
-
-
-def method_levels(methods: Iterable[str]) -> list[str]:
-    """The methods in the study's order: `analysis.report.METHOD_ORDER` first, others sorted."""
-    present = {str(m) for m in methods}
-    ordered = [m for m in METHOD_ORDER if m in present]
-    return ordered + sorted(present - set(ordered))
 
 
 # ------------------------------------------------------------------ vectorised statistics
@@ -820,28 +814,38 @@ def effect_uncertainty(
 
 
 @dataclass(frozen=True)
-class SweepCohort:
-    """One replicate cohort of a sweep cell, as its manifest lists it."""
-
-    cell: str
-    replicate: int
-    participants: int
-    group: str
-    db: Path
-    protocol: Path | None
-    complete: bool
-
-
-@dataclass(frozen=True)
 class Sweep:
-    """A sweep directory's manifest.json (the layout of ``study sweep``)."""
+    """A sweep over ``design.participants`` (`read_sweep`): its manifest and each cell's curve.
 
-    directory: Path
-    name: str
-    base_protocol: str
-    grid: Mapping[str, Sequence[Any]]
-    fixed: Mapping[str, Any]
-    cohorts: tuple[SweepCohort, ...]
+    The manifest is `analysis.sweep.read_manifest`'s, checked there; the
+    cohorts are its `analysis.sweep.SweepCohort`\\ s. A cell's curve (its
+    ``group``) is the label of its settings other than the participant
+    count: cells that differ in them are separate curves.
+    """
+
+    manifest: SweepManifest
+    #: cell id -> the cell's settings other than the participant count ("" when there are none)
+    group_of: Mapping[str, str]
+
+    @property
+    def directory(self) -> Path:
+        return self.manifest.sweep_dir
+
+    @property
+    def name(self) -> str:
+        return self.manifest.name
+
+    @property
+    def base_protocol(self) -> str:
+        return self.manifest.base_protocol
+
+    @property
+    def fixed(self) -> Mapping[str, Any]:
+        return self.manifest.fixed
+
+    @property
+    def cohorts(self) -> tuple[SweepCohort, ...]:
+        return self.manifest.cohorts
 
     @property
     def participant_counts(self) -> list[int]:
@@ -850,82 +854,34 @@ class Sweep:
     @property
     def groups(self) -> list[str]:
         """The settings other than the participant count, one label per combination."""
-        return sorted({c.group for c in self.cohorts})
+        return sorted({self.group_of[c.cell] for c in self.cohorts})
 
 
 def read_sweep(directory: str | Path) -> Sweep:
-    """Return the sweep in ``directory``; `InvalidOptionError` (one line) if it is not one.
+    """Return the sweep in ``directory``; a one-line error if it is not one for route (a).
 
-    Needs ``manifest.json`` (format 1) whose grid varies ``design.participants``.
-    Cells that differ in other grid settings form separate groups (separate curves).
+    The manifest is read and checked by `analysis.sweep.read_manifest`
+    (`ManifestError` if it is missing or malformed); its grid must vary
+    ``design.participants`` (`InvalidOptionError` if not: a well-formed
+    sweep of something else). Cells that differ in other grid settings form
+    separate groups (separate curves).
     """
-    folder = Path(directory)
-    if not folder.is_dir():
-        raise InvalidOptionError(f"sweep folder {folder} does not exist (or is not a folder)")
-    path = folder / "manifest.json"
-    if not path.is_file():
-        raise InvalidOptionError(
-            f"{folder} has no manifest.json: it is not a sweep folder (`study sweep FILE --out"
-            " DIR` writes one)"
-        )
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InvalidOptionError(f"{path} cannot be read as JSON: {e}") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != 1:
-        got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
-        raise InvalidOptionError(f"{path}: unknown manifest format {got!r} (this reads format 1)")
-    grid = manifest.get("grid")
-    fixed = manifest.get("fixed") or {}
-    if not isinstance(grid, dict) or not isinstance(fixed, dict):
-        raise InvalidOptionError(f"{path}: 'grid' and 'fixed' must be tables of settings")
-    counts = grid.get(PARTICIPANTS_KEY)
-    if not isinstance(counts, list) or not counts:
+    manifest = read_manifest(directory)
+    if PARTICIPANTS_KEY not in manifest.grid:
         where = (
-            f"it fixes {PARTICIPANTS_KEY} at {fixed[PARTICIPANTS_KEY]}"
-            if PARTICIPANTS_KEY in fixed
+            f"it fixes {PARTICIPANTS_KEY} at {manifest.fixed[PARTICIPANTS_KEY]}"
+            if PARTICIPANTS_KEY in manifest.fixed
             else f"its grid has no {PARTICIPANTS_KEY}"
         )
         raise InvalidOptionError(
-            f"{path}: {where}; a power curve needs a sweep whose grid varies"
-            f" {PARTICIPANTS_KEY} (e.g. [4, 8, 12, 16])"
+            f"{manifest.sweep_dir / MANIFEST_NAME}: {where}; a power curve needs a sweep whose"
+            f" grid varies {PARTICIPANTS_KEY} (e.g. [4, 8, 12, 16])"
         )
-    others = sorted(k for k in grid if k != PARTICIPANTS_KEY)
-    cohorts = []
-    cells = manifest.get("cells")
-    if not isinstance(cells, list) or not cells:
-        raise InvalidOptionError(f"{path} lists no cells")
-    for cell in cells:
-        try:
-            settings = cell["settings"]
-            group = ", ".join(f"{k}={settings[k]}" for k in others)
-            for c in cell["cohorts"]:
-                n = int(c.get("participants", settings[PARTICIPANTS_KEY]))
-                protocol = c.get("protocol")
-                cohorts.append(
-                    SweepCohort(
-                        cell=str(cell["id"]),
-                        replicate=int(c["replicate"]),
-                        participants=n,
-                        group=group,
-                        db=folder / str(c["db"]),
-                        protocol=folder / str(protocol) if protocol else None,
-                        complete=bool(c.get("complete", False)),
-                    )
-                )
-        except (KeyError, TypeError, ValueError) as e:
-            raise InvalidOptionError(
-                f"{path}: a cell lacks or mistypes {e} (each needs id, settings with"
-                f" {PARTICIPANTS_KEY}, and cohorts with replicate and db)"
-            ) from None
-    return Sweep(
-        directory=folder,
-        name=str(manifest.get("name", folder.name)),
-        base_protocol=str(manifest.get("base_protocol", "")),
-        grid=grid,
-        fixed=fixed,
-        cohorts=tuple(cohorts),
-    )
+    others = sorted(k for k in manifest.grid if k != PARTICIPANTS_KEY)
+    groups = {
+        cell.id: settings_label({k: cell.settings[k] for k in others}) for cell in manifest.cells
+    }
+    return Sweep(manifest=manifest, group_of=groups)
 
 
 #: how `analyse_cohort` computes the tests: "study" calls `analysis.stats` (pingouin), as
@@ -1015,9 +971,11 @@ def sweep_power(
     """Return route (a)'s power curves: per group and participant count, the share reaching alpha.
 
     Only complete cohorts (manifest ``complete``: every scheduled trial
-    completed) count; the others are skipped and counted in ``skipped`` and
-    the notes. ``statistics``: see `analyse_cohort`. ``progress`` is called
-    with 1 per cohort looked at.
+    completed) whose database exists count; the others are skipped and
+    counted in ``skipped`` and the notes. (`analysis.sweep.sweep_report`
+    also opens each database to check its trials against the manifest; this
+    route takes the manifest's word.) ``statistics``: see `analyse_cohort`.
+    ``progress`` is called with 1 per cohort looked at.
     """
     _check_common(alpha, 1, sweep.participant_counts or [2])
     start = time.perf_counter()
@@ -1025,20 +983,21 @@ def sweep_power(
     skipped = 0
     notes = []
     for cohort in sweep.cohorts:
-        if not cohort.complete or not cohort.db.is_file():
+        if not cohort.complete or cohort.db_missing:
             skipped += 1
             if cohort.complete:
-                notes.append(f"{cohort.cell} r{cohort.replicate:02d}: {cohort.db} is missing")
+                notes.append(
+                    f"{cohort.cell} {cohort.tag}: marked complete, but its database {cohort.db}"
+                    " does not exist"
+                )
         else:
-            res = analyse_cohort(
-                f"sqlite:///{cohort.db}", alpha=alpha, metrics=metrics, statistics=statistics
-            )
+            res = analyse_cohort(cohort.db_url, alpha=alpha, metrics=metrics, statistics=statistics)
             outcomes.append(
                 res.assign(
                     cell=cohort.cell,
                     replicate=cohort.replicate,
                     n=cohort.participants,
-                    group=cohort.group,
+                    group=sweep.group_of[cohort.cell],
                 )
             )
         if progress is not None:

@@ -34,7 +34,7 @@ failure and slow-trial policies of the four metrics do not apply to it.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, cast
@@ -299,7 +299,7 @@ def analyze(
     metrics = trial_metrics(study.trials, study.samples, study.environments)
     if metrics.empty:
         raise NoDataError(f"no completed, non-practice trials in {study.source}")
-    levels = _levels(metrics["method"])
+    levels = method_levels(metrics["method"])
     subjects = sorted(study.participants["code"].astype(str))
 
     notes: list[str] = []
@@ -374,11 +374,11 @@ def analyze(
     safety = tables.safety_table(safety_cells, levels=levels)
 
     files: list[Path] = []
-    files += _write_tables(out, "", table, stats)
+    files += write_tables(out, "", table, stats)
     safety_files = _write_safety(out, safety, safety_cells, safety_stats)
     files += safety_files
-    files.append(_write(out / "trial_metrics.csv", metrics.to_csv(index=False)))
-    files.append(_write(out / "cell_means.csv", cell_means.to_csv(index=False)))
+    files.append(write(out / "trial_metrics.csv", metrics.to_csv(index=False)))
+    files.append(write(out / "cell_means.csv", cell_means.to_csv(index=False)))
     if figures:
         files += plots.write_boxplots(cell_means, METRICS, out, levels=levels)
         files += plots.write_trajectory_figures(
@@ -403,7 +403,7 @@ def analyze(
                 }
             sub_table = tables.table_one(means, levels=levels)
             stem = f"{folder}/{factor.removesuffix('_index')}_{level}_"
-            sub_files = _write_tables(out, stem, sub_table, sub_stats)
+            sub_files = write_tables(out, stem, sub_table, sub_stats)
             files += sub_files
             breakdowns.append(Breakdown(factor, str(level), sub_table, sub_stats, sub_files))
             notes += [f"[{factor} = {level}] {w}" for w in _merge_metric_notes(sub_stats)]
@@ -418,7 +418,7 @@ def analyze(
         study, metrics, cell_means, table, stats, breakdowns, files, notes, exclusions,
         failures, missing, levels, out, slow_trials, safety_lines, verification,
     )  # fmt: skip
-    _write(report_path, text)
+    write(report_path, text)
     say(f"Wrote {len(files) + 1} files to {out} (see {report_path})")
     return AnalysisResult(
         out_dir=out,
@@ -707,8 +707,9 @@ def _software_version() -> str:
         return "(not installed as a package)"
 
 
-def _levels(methods: pd.Series) -> list[str]:
-    present = set(methods.astype(str))
+def method_levels(methods: Iterable[str]) -> list[str]:
+    """The methods in the study's order: `METHOD_ORDER` first, any others sorted."""
+    present = {str(m) for m in methods}
     ordered = [m for m in METHOD_ORDER if m in present]
     return ordered + sorted(present - set(ordered))
 
@@ -755,31 +756,33 @@ def _cell_means(used: pd.DataFrame, subjects: Sequence[str], levels: Sequence[st
     return frame
 
 
-def _write(path: Path, text: str) -> Path:
+def write(path: Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path``, its folder made as needed; the path."""
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text, encoding="utf-8")
     return path
 
 
-def _write_tables(
+def write_tables(
     out: Path, stem: str, table: pd.DataFrame, stats: dict[str, MetricStats]
 ) -> list[Path]:
+    """Table I, the ANOVA, the pairwise tests and Friedman as .md/.tex/.csv in ``out``."""
     anova = pd.concat([s.anova for s in stats.values()], ignore_index=True)
     posthoc = pd.concat([s.posthoc for s in stats.values()], ignore_index=True)
     fried = pd.concat([s.friedman for s in stats.values()], ignore_index=True)
     paths = [
-        _write(out / f"{stem}table1.md", tables.table_one_markdown(table) + "\n"),
-        _write(out / f"{stem}table1.tex", tables.table_one_latex(table)),
-        _write(out / f"{stem}table1.csv", tables.table_one_csv(table)),
-        _write(out / f"{stem}anova.md", _anova_markdown(anova) + "\n"),
-        _write(out / f"{stem}anova.csv", anova.to_csv(index=False)),
-        _write(out / f"{stem}posthoc.md", _posthoc_markdown(posthoc) + "\n"),
-        _write(out / f"{stem}posthoc.csv", posthoc.to_csv(index=False)),
-        _write(out / f"{stem}friedman.csv", fried.to_csv(index=False)),
+        write(out / f"{stem}table1.md", tables.table_one_markdown(table) + "\n"),
+        write(out / f"{stem}table1.tex", tables.table_one_latex(table)),
+        write(out / f"{stem}table1.csv", tables.table_one_csv(table)),
+        write(out / f"{stem}anova.md", _anova_markdown(anova) + "\n"),
+        write(out / f"{stem}anova.csv", anova.to_csv(index=False)),
+        write(out / f"{stem}posthoc.md", _posthoc_markdown(posthoc) + "\n"),
+        write(out / f"{stem}posthoc.csv", posthoc.to_csv(index=False)),
+        write(out / f"{stem}friedman.csv", fried.to_csv(index=False)),
     ]
     coefs = [s.mixed_coefficients for s in stats.values() if s.mixed_coefficients is not None]
     if coefs:
-        paths.append(_write(out / f"{stem}mixed_model.csv", pd.concat(coefs).to_csv(index=False)))
+        paths.append(write(out / f"{stem}mixed_model.csv", pd.concat(coefs).to_csv(index=False)))
     return paths
 
 
@@ -788,32 +791,32 @@ def _write_safety(
 ) -> list[Path]:
     """Write the Safety table and cells, and its tests when there were any."""
     paths = [
-        _write(out / "safety.md", tables.safety_table_markdown(safety) + "\n"),
-        _write(out / "safety.tex", tables.safety_table_latex(safety)),
-        _write(out / "safety.csv", tables.safety_table_csv(safety)),
-        _write(out / "safety_cells.csv", cells.to_csv(index=False)),
+        write(out / "safety.md", tables.safety_table_markdown(safety) + "\n"),
+        write(out / "safety.tex", tables.safety_table_latex(safety)),
+        write(out / "safety.csv", tables.safety_table_csv(safety)),
+        write(out / "safety_cells.csv", cells.to_csv(index=False)),
     ]
     if stats.n_entered == 0:  # nothing was tested: no files of NaN
         return paths
     fried = [stats.friedman, *(s.friedman for s in stats.metrics.values())]
     friedman_csv = pd.concat(fried, ignore_index=True).to_csv(index=False)
     paths += [
-        _write(out / "safety_cochran.csv", stats.cochran.to_csv(index=False)),
-        _write(out / "safety_friedman.csv", friedman_csv),
+        write(out / "safety_cochran.csv", stats.cochran.to_csv(index=False)),
+        write(out / "safety_friedman.csv", friedman_csv),
     ]
     if stats.metrics:
         anova = pd.concat([s.anova for s in stats.metrics.values()], ignore_index=True)
         posthoc = pd.concat([s.posthoc for s in stats.metrics.values()], ignore_index=True)
         paths += [
-            _write(out / "safety_anova.csv", anova.to_csv(index=False)),
-            _write(out / "safety_posthoc.csv", posthoc.to_csv(index=False)),
+            write(out / "safety_anova.csv", anova.to_csv(index=False)),
+            write(out / "safety_posthoc.csv", posthoc.to_csv(index=False)),
         ]
         coefs = [
             s.mixed_coefficients for s in stats.metrics.values() if s.mixed_coefficients is not None
         ]
         if coefs:
             paths.append(
-                _write(out / "safety_mixed_model.csv", pd.concat(coefs).to_csv(index=False))
+                write(out / "safety_mixed_model.csv", pd.concat(coefs).to_csv(index=False))
             )
     return paths
 
@@ -846,7 +849,7 @@ def _safety_section(
         "",
         tables.safety_table_markdown(safety),
         "",
-        "Files: " + ", ".join(_link(p, out) for p in files[:4]),
+        "Files: " + ", ".join(link(p, out) for p in files[:4]),
         "",
     ]
     if stats.n_entered == 0:
@@ -875,11 +878,11 @@ def _safety_section(
     ]
     lines += [f"{n}\n" for n in stats.notes]
     lines += [
-        _sentence(m, stats.metrics[m], quiet_refusals=m == "depth_cm") + "\n"
+        sentence(m, stats.metrics[m], quiet_refusals=m == "depth_cm") + "\n"
         for m in ("depth_cm", "time_inside_s")
         if m in stats.metrics
     ]
-    lines += ["Files: " + ", ".join(_link(p, out) for p in files[4:]), ""]
+    lines += ["Files: " + ", ".join(link(p, out) for p in files[4:]), ""]
     return lines
 
 
@@ -946,7 +949,7 @@ def _posthoc_markdown(posthoc: pd.DataFrame) -> str:
     return cast(str, frame.to_markdown(index=False, disable_numparse=True))
 
 
-def _sentence(metric: str, s: MetricStats, *, quiet_refusals: bool = False) -> str:
+def sentence(metric: str, s: MetricStats, *, quiet_refusals: bool = False) -> str:
     """The numbers of one metric written out, e.g. 'F(3, 45) = 12.34, p < 0.0001, ...'.
 
     ``quiet_refusals`` leaves out the tests refused for missing cells, where
@@ -998,7 +1001,8 @@ def _sentence(metric: str, s: MetricStats, *, quiet_refusals: bool = False) -> s
     return f"**{name}** ({unit}). " + " ".join(parts)
 
 
-def _link(path: Path, out: Path) -> str:
+def link(path: Path, out: Path) -> str:
+    """A Markdown link to ``path``, relative to the report's folder ``out``."""
     rel = path.relative_to(out).as_posix()
     return f"[{rel}]({rel})"
 
@@ -1095,7 +1099,7 @@ def _report_text(
         "",
         tables.table_one_markdown(table),
         "",
-        "Files: " + ", ".join(_link(out / f"table1.{ext}", out) for ext in ("md", "tex", "csv")),
+        "Files: " + ", ".join(link(out / f"table1.{ext}", out) for ext in ("md", "tex", "csv")),
         "",
         *safety_lines,
         "## Statistics",
@@ -1106,10 +1110,10 @@ def _report_text(
         f"policy: `{missing}`.",
         "",
     ]
-    lines += [_sentence(m, stats[m]) + "\n" for m in METRICS]
+    lines += [sentence(m, stats[m]) + "\n" for m in METRICS]
     stat_files = [p for p in files if p.parent == out and p.stem in (
         "anova", "posthoc", "friedman", "mixed_model")]  # fmt: skip
-    lines += ["Files: " + ", ".join(_link(p, out) for p in stat_files), ""]
+    lines += ["Files: " + ", ".join(link(p, out) for p in stat_files), ""]
     lines += ["### ANOVA", "", (out / "anova.md").read_text().rstrip(), ""]
     lines += ["### Pairwise comparisons (Holm)", "", (out / "posthoc.md").read_text().rstrip(), ""]
     pngs = [p for p in files if p.suffix == ".png"]
@@ -1131,10 +1135,10 @@ def _report_text(
             tables.table_one_markdown(b.table),
             "",
         ]
-        lines += [_sentence(m, b.stats[m]) + "\n" for m in METRICS]
-        lines += ["Files: " + ", ".join(_link(p, out) for p in b.files), ""]
-    lines += ["## Data files", "", "- " + _link(out / "trial_metrics.csv", out)
+        lines += [sentence(m, b.stats[m]) + "\n" for m in METRICS]
+        lines += ["Files: " + ", ".join(link(p, out) for p in b.files), ""]
+    lines += ["## Data files", "", "- " + link(out / "trial_metrics.csv", out)
               + ": one row per completed trial, with `used` and `excluded_reason`",
-              "- " + _link(out / "cell_means.csv", out)
+              "- " + link(out / "cell_means.csv", out)
               + ": one row per participant x method (empty cells kept)", ""]  # fmt: skip
     return "\n".join(lines)

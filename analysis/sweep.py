@@ -44,9 +44,11 @@ from the manifest, whose database is missing or unreadable or refused by the
 analysis, or whose trials ran under another protocol than the manifest
 names. Each is listed with the reason in report.md, its warnings and the
 summary, and left out of every table, figure and check. A missing or
-malformed manifest is a one-line `analysis.errors.InvalidOptionError` (bad
-input: ``study`` exits with code 2); a sweep without a single cohort to
-analyse, a one-line `analysis.errors.NoDataError`.
+malformed manifest is a one-line `analysis.errors.ManifestError` (an
+`InvalidOptionError`: bad input, ``study`` exits with code 2); a sweep
+without a single cohort to analyse, a one-line `analysis.errors.NoDataError`.
+`read_manifest` is the one reader of the manifest: `analysis.power` reads
+the sweeps of its route (a) with it too.
 
 Example::
 
@@ -81,7 +83,7 @@ from matplotlib.figure import Figure
 
 from analysis import figures as plots
 from analysis import tables
-from analysis.errors import AnalysisWarning, Error, InvalidOptionError, NoDataError
+from analysis.errors import AnalysisWarning, Error, InvalidOptionError, ManifestError, NoDataError
 from analysis.metrics import METRIC_LABELS, METRIC_LONG_NAMES, METRIC_UNITS, METRICS
 from analysis.report import (
     FAILURE_POLICIES,
@@ -89,13 +91,13 @@ from analysis.report import (
     AnalysisResult,
     FailurePolicy,
     SlowPolicy,
-    _levels,
-    _link,
-    _sentence,
-    _write,
-    _write_tables,
     analyze,
     fmt_p,
+    link,
+    method_levels,
+    sentence,
+    write,
+    write_tables,
 )
 from analysis.stats import MISSING_POLICIES, MetricStats, MissingPolicy, analyse_metric
 
@@ -128,7 +130,8 @@ class SweepCohort:
     db_url: str
     #: the database file, or None for a URL
     db_path: Path | None
-    protocol: str | None
+    #: the cohort's protocol file (resolved against DIR), None when the manifest names none
+    protocol: Path | None
     protocol_hash: str
     participants: int
     complete: bool
@@ -137,6 +140,11 @@ class SweepCohort:
     def tag(self) -> str:
         """``r00``, ``r01``, ...: the replicate's folder name in the report."""
         return f"r{self.replicate:02d}"
+
+    @property
+    def db_missing(self) -> bool:
+        """Whether the cohort's database file does not exist (never for a URL)."""
+        return self.db_path is not None and not self.db_path.is_file()
 
 
 @dataclass(frozen=True)
@@ -166,6 +174,11 @@ class SweepManifest:
     def fields(self) -> list[str]:
         """The grid's fields, in the manifest's order."""
         return list(self.grid)
+
+    @property
+    def cohorts(self) -> tuple[SweepCohort, ...]:
+        """Every cell's cohorts, cell by cell in the manifest's order."""
+        return tuple(c for cell in self.cells for c in cell.cohorts)
 
 
 def _plain(value: Any) -> Any:
@@ -201,9 +214,16 @@ class _Reader:
     def __init__(self, path: Path) -> None:
         self.path = path
 
-    def fail(self, where: str, problem: str) -> InvalidOptionError:
+    def fail(self, where: str, problem: str) -> ManifestError:
         place = f"{self.path}: {where}" if where else str(self.path)
-        return InvalidOptionError(f"{place} {problem}")
+        return ManifestError(f"{place} {problem}")
+
+    def inside(self, root: Path, relative: str, where: str) -> Path:
+        """``root / relative`` resolved; it must stay inside ``root``."""
+        path = (root / relative).resolve()
+        if not path.is_relative_to(root.resolve()):
+            raise self.fail(where, f"{relative!r} is outside the sweep folder")
+        return path
 
     def get(
         self, obj: Mapping[str, Any], key: str, kind: type | tuple[type, ...], where: str
@@ -222,27 +242,31 @@ class _Reader:
 
 
 def read_manifest(sweep_dir: str | Path) -> SweepManifest:
-    """Return the sweep's manifest (``DIR/manifest.json``), checked (`InvalidOptionError` if not).
+    """Return the sweep's manifest (``DIR/manifest.json``), checked (`ManifestError` if not).
 
     Checks the format (1), the types of every field, that the grid is a
     non-empty object of non-empty lists, that each cell's settings give one
     of the grid's values for each of its fields (and no other field), that
-    cell ids and a cell's replicates are unique, and that database paths
-    stay inside ``DIR``.
+    cell ids and a cell's replicates are unique, and that database and
+    protocol paths stay inside ``DIR``. Every refusal is one line naming
+    the file and the place in it.
     """
     root = Path(sweep_dir)
     if not root.is_dir():
-        raise InvalidOptionError(
-            f"sweep folder {root} does not exist (the --out folder of study sweep)"
+        raise ManifestError(
+            f"sweep folder {root} does not exist or is not a folder (the --out folder of"
+            " study sweep)"
         )
     path = root / MANIFEST_NAME
     r = _Reader(path)
     if not path.is_file():
-        raise InvalidOptionError(
+        raise ManifestError(
             f"no {MANIFEST_NAME} in {root}: not a sweep folder (study sweep writes it first)"
         )
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise r.fail("", f"cannot be read: {e.strerror or e}") from e
     except UnicodeDecodeError as e:
         raise r.fail("", f"is not UTF-8 text ({e.reason} at byte {e.start})") from e
     except json.JSONDecodeError as e:
@@ -295,7 +319,7 @@ def read_manifest(sweep_dir: str | Path) -> SweepManifest:
                 raise r.fail(
                     f"{where}.settings.{fld}", f"is {value!r}, not one of the grid's {grid[fld]}"
                 )
-        label = r.get(raw, "label", str, where) if "label" in raw else _label(settings)
+        label = r.get(raw, "label", str, where) if "label" in raw else settings_label(settings)
         cohorts = _read_cohorts(r, root, cell_id, r.get(raw, "cohorts", list, where), where)
         cells.append(SweepCell(cell_id, dict(settings), label, cohorts))
     return SweepManifest(
@@ -303,7 +327,8 @@ def read_manifest(sweep_dir: str | Path) -> SweepManifest:
     )
 
 
-def _label(settings: Mapping[str, Any]) -> str:
+def settings_label(settings: Mapping[str, Any]) -> str:
+    """Grid settings as one label: ``'design.participants=4, design.sets=1'`` (in their order)."""
     return ", ".join(f"{k}={v}" for k, v in settings.items())
 
 
@@ -324,11 +349,11 @@ def _read_cohorts(
         if "://" in db:  # a server database: the URL as it is
             db_url, db_path = db, None
         else:
-            db_path = (root / db).resolve()
-            if not db_path.is_relative_to(root.resolve()):
-                raise r.fail(f"{at}.db", f"{db!r} is outside the sweep folder")
+            db_path = r.inside(root, db, f"{at}.db")
             db_url = f"sqlite:///{db_path}"
-        protocol = r.get(raw, "protocol", str, at) if "protocol" in raw else None
+        protocol = None
+        if "protocol" in raw:
+            protocol = r.inside(root, r.get(raw, "protocol", str, at), f"{at}.protocol")
         participants = r.get(raw, "participants", int, at)
         if participants < 1:
             raise r.fail(f"{at}.participants", f"must be at least 1, got {participants}")
@@ -552,7 +577,7 @@ def _trial_counts(db_url: str) -> tuple[dict[str, int], list[str]]:
 
 def _cohort_problem(cohort: SweepCohort) -> str | None:
     """Why a cohort cannot be analysed (module docstring), or None."""
-    if cohort.db_path is not None and not cohort.db_path.is_file():
+    if cohort.db_missing:
         return (
             f"not complete: not started (no database {cohort.db})"
             if not cohort.complete
@@ -608,8 +633,8 @@ def sweep_report(
     policies, applied to every cohort. ``alpha`` is the significance level of
     the p figures and counts. ``figures=False`` draws nothing. Warnings (the
     cohorts' analysis warnings, skipped cohorts) go to ``echo`` and into
-    report.md. A missing or malformed manifest raises `InvalidOptionError`;
-    a sweep without a single complete cohort, `NoDataError`.
+    report.md. A missing or malformed manifest raises `ManifestError` (an
+    `InvalidOptionError`); a sweep without a single complete cohort, `NoDataError`.
     """
     if failures not in FAILURE_POLICIES:
         raise InvalidOptionError(f"failures must be one of {FAILURE_POLICIES}, got {failures!r}")
@@ -695,11 +720,11 @@ def sweep_report(
                 target, result_cell, stats, pooled, alpha=alpha, figures=figures
             )
             files += result_cell.files
-    files.append(_write(target / "sweep_stats.csv", stats.to_csv(index=False)))
-    files.append(_write(target / "sweep_pooled.csv", pooled.to_csv(index=False)))
-    files.append(_write(target / "sweep_safety.csv", safety.to_csv(index=False)))
-    files.append(_write(target / "orderings.csv", orderings.to_csv(index=False)))
-    files.append(_write(target / "orderings_replicates.csv", per_replicate.to_csv(index=False)))
+    files.append(write(target / "sweep_stats.csv", stats.to_csv(index=False)))
+    files.append(write(target / "sweep_pooled.csv", pooled.to_csv(index=False)))
+    files.append(write(target / "sweep_safety.csv", safety.to_csv(index=False)))
+    files.append(write(target / "orderings.csv", orderings.to_csv(index=False)))
+    files.append(write(target / "orderings_replicates.csv", per_replicate.to_csv(index=False)))
     grid_files: list[Path] = []
     if figures:
         for metric in METRICS:
@@ -717,7 +742,7 @@ def sweep_report(
         manifest, cells, skipped, stats, orderings, grid_files, notes, target, alpha,
         failures, missing, slow_trials,
     )  # fmt: skip
-    _write(report_path, text)
+    write(report_path, text)
     summary = _summary(manifest, cells, skipped, orderings, report_path)
     return SweepReport(
         out_dir=target,
@@ -762,7 +787,7 @@ def _pool_cell(
         out.replicate_orderings = {o.name: [] for o in ORDERINGS}
         return out
     methods = pd.concat([r.analysis.cell_means["method"].astype(str) for r in replicates])
-    levels = _levels(methods)
+    levels = method_levels(methods)
     out.levels = levels
     cell_means = pd.concat(
         [_relabel(r.analysis.cell_means, r.cohort.tag) for r in replicates], ignore_index=True
@@ -839,7 +864,7 @@ def _means(table_one: pd.DataFrame, metric: str, levels: Sequence[str]) -> dict[
 
 
 def _all_levels(cells: Sequence[CellResult]) -> list[str]:
-    return _levels(pd.Series([m for c in cells for m in c.levels], dtype=object))
+    return method_levels(pd.Series([m for c in cells for m in c.levels], dtype=object))
 
 
 def _settings(manifest: SweepManifest, cell: SweepCell) -> dict[str, Any]:
@@ -1189,13 +1214,13 @@ def _write_cell(
     assert c.safety_table is not None and c.spread is not None
     folder = out / "cells" / c.cell.id
     folder.mkdir(parents=True, exist_ok=True)
-    paths = _write_tables(folder, "", c.table_one, c.stats)
+    paths = write_tables(folder, "", c.table_one, c.stats)
     paths += [
-        _write(folder / "safety.md", tables.safety_table_markdown(c.safety_table) + "\n"),
-        _write(folder / "safety.tex", tables.safety_table_latex(c.safety_table)),
-        _write(folder / "safety.csv", tables.safety_table_csv(c.safety_table)),
-        _write(folder / "spread.csv", c.spread.to_csv(index=False)),
-        _write(folder / "cell_means.csv", c.cell_means.to_csv(index=False)),
+        write(folder / "safety.md", tables.safety_table_markdown(c.safety_table) + "\n"),
+        write(folder / "safety.tex", tables.safety_table_latex(c.safety_table)),
+        write(folder / "safety.csv", tables.safety_table_csv(c.safety_table)),
+        write(folder / "spread.csv", c.spread.to_csv(index=False)),
+        write(folder / "cell_means.csv", c.cell_means.to_csv(index=False)),
     ]
     if figures:
         paths += plots.write_boxplots(c.cell_means, METRICS, folder, levels=c.levels)
@@ -1403,7 +1428,7 @@ def _report_text(
         orderings_markdown(orderings),
         "",
         "Files: "
-        + ", ".join(_link(out / n, out) for n in ("orderings.csv", "orderings_replicates.csv")),
+        + ", ".join(link(out / n, out) for n in ("orderings.csv", "orderings_replicates.csv")),
         "",
         "## Across the grid",
         "",
@@ -1448,7 +1473,7 @@ def _report_text(
     lines += [
         "Files: "
         + ", ".join(
-            _link(out / n, out) for n in ("sweep_stats.csv", "sweep_pooled.csv", "sweep_safety.csv")
+            link(out / n, out) for n in ("sweep_stats.csv", "sweep_pooled.csv", "sweep_safety.csv")
         ),
         "",
         "## Cells",
@@ -1469,7 +1494,7 @@ def _cell_section(
         listing = "; ".join(
             f"{r.cohort.tag} (seed {r.cohort.seed}, "
             f"{r.analysis.cell_means['participant'].nunique()} participants, "
-            + _link(r.analysis.report_path, out)
+            + link(r.analysis.report_path, out)
             + ")"
             for r in c.replicates
         )
@@ -1508,7 +1533,7 @@ def _cell_section(
         "",
         "Pooled statistics:",
         "",
-        *(_sentence(m, c.stats[m]) + "\n" for m in METRICS),
+        *(sentence(m, c.stats[m]) + "\n" for m in METRICS),
         "Orderings: "
         + "; ".join(f"{o.title}: {_ordering_cell(by.loc[o.name])}" for o in ORDERINGS)
         + ".",
@@ -1518,7 +1543,7 @@ def _cell_section(
     if pngs:
         lines += [*(f"![{c.cell.id} {p.stem}]({_rel(p, out)})" for p in pngs), ""]
     lines += [
-        "Files: " + ", ".join(_link(p, out) for p in c.files if p.suffix != ".png"),
+        "Files: " + ", ".join(link(p, out) for p in c.files if p.suffix != ".png"),
         "",
     ]
     return lines

@@ -20,6 +20,7 @@ import shutil
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -31,7 +32,7 @@ from typer.testing import CliRunner
 
 from analysis import power as pw
 from analysis import stats
-from analysis.errors import InvalidOptionError, NoDataError
+from analysis.errors import InvalidOptionError, ManifestError, NoDataError
 from analysis.metrics import METRICS, trial_metrics
 from analysis.synthetic import SyntheticConfig, make_synthetic_tables, write_tables
 from study.config.protocol import DEFAULT_PROTOCOL, load_protocol
@@ -469,9 +470,7 @@ def dataclasses_replace_metrics(
     return dataclasses.replace(model, metrics=dict(metrics))
 
 
-def dataclasses_replace_metric(
-    model: pw.PowerModel, metric: str, **changes: float
-) -> pw.PowerModel:
+def dataclasses_replace_metric(model: pw.PowerModel, metric: str, **changes: Any) -> pw.PowerModel:
     import dataclasses
 
     metrics = dict(model.metrics)
@@ -599,21 +598,67 @@ def test_sweep_power_counts_complete_cohorts(small_sweep: Path) -> None:
     assert any("not complete" in note for note in result.notes)
 
 
+def one_cell_manifest(field: str, value: object, fixed: Mapping[str, object]) -> dict[str, Any]:
+    """A well-formed manifest of one cell setting ``field`` to ``value``, one cohort."""
+    return {
+        "format": 1, "name": "s", "base_protocol": str(DEFAULT_PROTOCOL), "base_hash": "0" * 64,
+        "replicates": 1, "grid": {field: [value]}, "fixed": dict(fixed),
+        "cells": [{"id": "c00", "settings": {field: value}, "label": f"{field}={value}",
+                   "cohorts": [{"replicate": 0, "seed": 1, "dir": "cells/c00/r00",
+                                "db": "cells/c00/r00/study.db", "protocol_hash": "0" * 64,
+                                "participants": 4, "complete": True}]}],
+    }  # fmt: skip
+
+
 def test_read_sweep_refuses_what_is_not_a_participant_sweep(tmp_path: Path) -> None:
-    with pytest.raises(InvalidOptionError, match=r"no manifest\.json"):
+    """The manifest's own checks are `analysis.sweep.read_manifest`'s; power adds the grid's n."""
+    path = tmp_path / "manifest.json"
+
+    def refusal(manifest: object, kind: type[Exception] = ManifestError) -> str:
+        path.write_text(manifest if isinstance(manifest, str) else json.dumps(manifest))
+        with pytest.raises(kind) as e:
+            pw.read_sweep(tmp_path)
+        text = str(e.value)
+        assert "\n" not in text and str(path) in text
+        # well-formed but not over design.participants is an InvalidOptionError of its own
+        assert isinstance(e.value, ManifestError) == (kind is ManifestError)
+        return text
+
+    with pytest.raises(ManifestError, match=r"^no manifest\.json in .*: not a sweep folder"):
         pw.read_sweep(tmp_path)
-    (tmp_path / "manifest.json").write_text("{not json")
-    with pytest.raises(InvalidOptionError, match="cannot be read as JSON"):
-        pw.read_sweep(tmp_path)
-    manifest = {"format": 1, "grid": {"controllers.fisher.eigen_floor_per_m": [0.5, 1.0]},
-                "fixed": {"design.participants": 8}, "cells": []}  # fmt: skip
-    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(InvalidOptionError, match=r"fixes design\.participants at 8"):
-        pw.read_sweep(tmp_path)
-    manifest["grid"] = {"design.participants": [4, 8]}
-    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(InvalidOptionError, match="lists no cells"):
-        pw.read_sweep(tmp_path)
+    with pytest.raises(ManifestError, match="does not exist"):
+        pw.read_sweep(tmp_path / "nothing")
+    assert "is not valid JSON" in refusal("{not json")
+    good = one_cell_manifest("design.participants", 4, {"design.sets": 1})
+    no_db = {**good, "cells": [{**good["cells"][0], "cohorts": [{"replicate": 0}]}]}
+    assert "lacks cells[0].cohorts[0].db" in refusal(no_db)
+    assert "cells is empty" in refusal({**good, "cells": []})
+    floor = one_cell_manifest("controllers.fisher.eigen_floor_per_m", 0.5, {})
+    fixed = {**floor, "fixed": {"design.participants": 8}}
+    for manifest, message in ((fixed, "fixes design.participants at 8"),
+                              (floor, "its grid has no design.participants")):  # fmt: skip
+        text = refusal(manifest, InvalidOptionError)
+        assert message in text and "whose grid varies design.participants" in text
+    path.write_text(json.dumps(good))
+    sweep = pw.read_sweep(tmp_path)  # the good one reads, paths resolved against the folder
+    (cohort,) = sweep.cohorts
+    assert cohort.db_path == tmp_path.resolve() / "cells/c00/r00/study.db" and cohort.db_missing
+    assert sweep.participant_counts == [4] and sweep.groups == [""] and sweep.name == "s"
+
+
+def test_sweep_power_skips_a_complete_cohort_without_its_database(
+    tmp_path: Path, small_sweep: Path
+) -> None:
+    folder = tmp_path / "gone"
+    shutil.copytree(small_sweep, folder)
+    (folder / "cells/c00/r00/study.db").unlink()
+    result = pw.sweep_power(pw.read_sweep(folder), statistics="vectorised")
+    assert result.studies == 1 and result.skipped == 3
+    assert set(result.curves["n"]) == {8}
+    assert any(
+        "c00 r00: marked complete, but its database cells/c00/r00/study.db does not exist" in n
+        for n in result.notes
+    )
 
 
 def test_sweep_groups_by_the_other_grid_settings(tmp_path: Path, small_sweep: Path) -> None:
@@ -628,6 +673,12 @@ def test_sweep_groups_by_the_other_grid_settings(tmp_path: Path, small_sweep: Pa
     assert sweep.groups == [
         "controllers.fisher.eigen_floor_per_m=0.5",
         "controllers.fisher.eigen_floor_per_m=1.0",
+    ]
+    result = pw.sweep_power(sweep, statistics="vectorised")
+    # one curve per floor, each with its one complete cohort
+    assert sorted(set(zip(result.curves["group"], result.curves["n"], strict=True))) == [
+        ("controllers.fisher.eigen_floor_per_m=0.5", 4),
+        ("controllers.fisher.eigen_floor_per_m=1.0", 8),
     ]
 
 
@@ -823,8 +874,9 @@ def test_cli_bad_input_is_one_line_and_exit_2(
                          set(tables["trials"].loc[oa, "id"]))]})  # fmt: skip
     (tmp_path / "empty").mkdir()
     (tmp_path / "fixed").mkdir()
-    (tmp_path / "fixed" / "manifest.json").write_text(json.dumps(
-        {"format": 1, "grid": {"design.sets": [1, 2]}, "fixed": {}, "cells": []}))  # fmt: skip
+    (tmp_path / "fixed" / "manifest.json").write_text(
+        json.dumps(one_cell_manifest("design.sets", 1, {}))
+    )
     names = {
         "OUT": str(tmp_path / "out"), "MISSING.db": str(tmp_path / "missing.db"),
         "PILOT": pilot_db.removeprefix("sqlite:///"), "NO_OA": no_oa.removeprefix("sqlite:///"),

@@ -23,7 +23,7 @@ import pingouin as pg
 import pytest
 import tomli_w
 
-from analysis.errors import InvalidOptionError, NoDataError
+from analysis.errors import InvalidOptionError, ManifestError, NoDataError
 from analysis.load import load_study
 from analysis.metrics import METRICS, trial_metrics
 from analysis.report import analyze
@@ -657,6 +657,10 @@ def _edit(change: Callable[[dict[str, Any]], Any]) -> str:
             "cells[0].cohorts[0].db '../../etc/study.db' is outside the sweep folder",
         ),
         (
+            _edit(lambda d: d["cells"][0]["cohorts"][0].update(protocol="/etc/protocol.toml")),
+            "cells[0].cohorts[0].protocol '/etc/protocol.toml' is outside the sweep folder",
+        ),
+        (
             _edit(lambda d: d["cells"][0]["cohorts"][0].pop("seed")),
             "lacks cells[0].cohorts[0].seed",
         ),
@@ -664,20 +668,26 @@ def _edit(change: Callable[[dict[str, Any]], Any]) -> str:
 )
 def test_a_malformed_manifest_is_one_line_error(tmp_path: Path, text: str, message: str) -> None:
     (tmp_path / "manifest.json").write_text(text)
-    with pytest.raises(InvalidOptionError) as e:
+    with pytest.raises(ManifestError) as e:
         sweep_report(tmp_path)
+    assert isinstance(e.value, InvalidOptionError)  # bad input: study exits with code 2
     assert message in str(e.value)
     assert "\n" not in str(e.value) and str(tmp_path / "manifest.json") in str(e.value)
 
 
 def test_a_missing_manifest_or_folder_is_one_line_error(tmp_path: Path) -> None:
-    with pytest.raises(InvalidOptionError, match=r"^no manifest\.json in .*: not a sweep folder"):
+    with pytest.raises(ManifestError, match=r"^no manifest\.json in .*: not a sweep folder"):
         sweep_report(tmp_path)
-    with pytest.raises(InvalidOptionError, match="does not exist"):
+    with pytest.raises(ManifestError, match="does not exist"):
         sweep_report(tmp_path / "nothing")
-    (tmp_path / "manifest.json").write_text(_edit(lambda d: None))
+    (tmp_path / "manifest.json").write_text(
+        _edit(lambda d: d["cells"][0]["cohorts"][0].update(protocol="cells/c00/r00/p.toml"))
+    )
     manifest = read_manifest(tmp_path)  # the good one reads
-    assert manifest.cells[0].cohorts[0].db_path == tmp_path.resolve() / "cells/c00/r00/study.db"
+    cohort = manifest.cells[0].cohorts[0]
+    assert cohort.db_path == tmp_path.resolve() / "cells/c00/r00/study.db" and cohort.db_missing
+    assert cohort.protocol == tmp_path.resolve() / "cells/c00/r00/p.toml"
+    assert manifest.cohorts == (cohort,)
     with pytest.raises(InvalidOptionError, match="alpha must be between 0 and 1"):
         sweep_report(tmp_path, alpha=0.0)
 
