@@ -28,8 +28,8 @@ from numpy.typing import ArrayLike
 from ngsc.beliefs import BeliefParams, check_beliefs, confidence, predict_beliefs
 from ngsc.errors import InvalidParameterError, InvalidStateError, UnknownControllerError
 from ngsc.fisher import FisherParams, FisherPlan, compute_fisher
-from ngsc.geometry import Cylinder, signed_distance, signed_distance_gradient, wrap_angle
-from ngsc.policy import ROTATION, VELOCITY, AnalyticExpert, RobotPolicy, make_states
+from ngsc.geometry import Cylinder, wrap_angle
+from ngsc.policy import STATE_DIM, AnalyticExpert, RobotPolicy
 from ngsc.types import FloatArray
 
 
@@ -211,6 +211,20 @@ class ControlOutput:
     extras: dict[str, float] = field(default_factory=dict)
 
 
+_IDENTITY = np.eye(2)
+
+
+def _identity() -> FloatArray:
+    """A fresh 2 x 2 identity (the F_inv of a step that does not assist)."""
+    return _IDENTITY.copy()
+
+
+def _argmax(beliefs: FloatArray) -> int:
+    """The first index of the largest belief, as ``np.argmax`` (finite beliefs)."""
+    b: list[float] = beliefs.tolist()
+    return b.index(max(b))
+
+
 def _all_finite(v: FloatArray) -> bool:
     # A few elements: a Python loop costs a fraction of numpy's reduction call.
     return all(map(math.isfinite, v.ravel().tolist()))
@@ -226,7 +240,11 @@ def _check_vector(value: ArrayLike, n: int, name: str) -> FloatArray:
 
 
 class Controller(ABC):
-    """One control method. `step` validates its input, then calls `_step`."""
+    """One control method. `step` validates its input, then calls `_step`.
+
+    `step_trusted` is the trial loop's fast path: the same result for the
+    same input, without re-checking the pose its caller produced itself.
+    """
 
     name: ClassVar[str]
     #: whether the method consults the robot policy (NG and LB do)
@@ -238,7 +256,7 @@ class Controller(ABC):
         policy: RobotPolicy | None = None,
         seed: int = 0,
     ) -> None:
-        """``policy`` defaults to the shipped network (`ngsc.network`) for NG and LB.
+        """``policy`` defaults to the shipped network (`default_policy`) for NG and LB.
 
         DC and OA never consult a policy; they get the analytic expert, which
         costs nothing to build, so that ``self.policy`` is always set.
@@ -269,11 +287,29 @@ class Controller(ABC):
             b = predict_beliefs(pose_v[:2], context.start_xy, context.goals, self.params.beliefs)
         else:
             b = check_beliefs(beliefs, context.goals.shape[0])
-        out = self._step(pose_v, a_h, context, b)
+        return self._checked(self._step(pose_v, a_h, context, b), pose_v, a_h)
+
+    def step_trusted(
+        self, pose: FloatArray, user_command: ArrayLike, context: StepContext
+    ) -> ControlOutput:
+        """`step` for a caller that produced ``pose`` itself (the trial loop's fast path).
+
+        ``pose`` must be a finite float array of shape (3,), e.g. the pose
+        forward kinematics reached; it is used as given, not checked. The
+        user's command comes from a device and is checked as `step` checks
+        it; ``context`` was checked when it was built; the executed command
+        is checked as in `step`. The result is the one `step` gives for the
+        same input, bit for bit.
+        """
+        a_h = _check_vector(user_command, 3, "user_command")
+        b = predict_beliefs(pose[:2], context.start_xy, context.goals, self.params.beliefs)
+        return self._checked(self._step(pose, a_h, context, b), pose, a_h)
+
+    def _checked(self, out: ControlOutput, pose: FloatArray, a_h: FloatArray) -> ControlOutput:
         if not _all_finite(out.command):
             raise InvalidStateError(
                 f"{self.name} produced a non-finite command {out.command.tolist()} at pose"
-                f" {pose_v.tolist()} for user command {a_h.tolist()}"
+                f" {pose.tolist()} for user command {a_h.tolist()}"
             )
         return out
 
@@ -291,17 +327,18 @@ class DirectControl(Controller):
     def _step(
         self, pose: FloatArray, a_h: FloatArray, context: StepContext, beliefs: FloatArray
     ) -> ControlOutput:
-        return ControlOutput(a_h.copy(), a_h, np.eye(2), 0.0, beliefs)
+        return ControlOutput(a_h.copy(), a_h, _identity(), 0.0, beliefs)
 
 
 def default_policy() -> RobotPolicy:
     """The learned network of the paper (Section VI), loaded from the shipped weights.
 
-    Imported on first use, so that DC, OA and the geometry do not pay for
-    torch; raises `ngsc.errors.WeightsError` if the weights are missing or
-    damaged (never a silent fallback: a study must know which policy it ran).
+    Evaluated with numpy (`ngsc.inference`: no torch, no training code),
+    imported on first use, so that DC, OA and the geometry do not pay for it;
+    raises `ngsc.errors.WeightsError` if the weights are missing or damaged
+    (never a silent fallback: a study must know which policy it ran).
     """
-    from ngsc.network import load_default_policy
+    from ngsc.inference import load_default_policy
 
     return load_default_policy()
 
@@ -345,7 +382,7 @@ class NaturalGradient(Controller):
         u = np.empty(3)
         u[:2] = speed_law(f_inv, a_h[:2], self.params.natural_gradient.speed_law)
         u[2] = a_h[2]
-        best = int(np.argmax(beliefs))
+        best = _argmax(beliefs)
         return ControlOutput(u, a_h, f_inv, 0.0, beliefs, fisher.robot_actions[best])
 
 
@@ -365,22 +402,37 @@ class LinearBlending(Controller):
     def _step(
         self, pose: FloatArray, a_h: FloatArray, context: StepContext, beliefs: FloatArray
     ) -> ControlOutput:
-        best = int(np.argmax(beliefs))
-        state = make_states(pose[None, :2], pose[2], context.obstacle.center, context.goals[best])
+        # One state and a few scalars: Python floats, not numpy calls on 2-vectors.
+        # The operations (and numpy's hypot and cos/sin, where they were numpy's)
+        # are those of the vector form, so the result is the same bit for bit.
+        best = _argmax(beliefs)
+        x, y, yaw = pose.tolist()
+        gx, gy = context.goals[best].tolist()
+        obstacle = context.obstacle
+        state = np.array(
+            [x, y, np.cos(yaw), np.sin(yaw), obstacle.x_m, obstacle.y_m, gx, gy]
+        ).reshape(1, STATE_DIM)
         a_r = np.asarray(self.policy.actions(state), dtype=float)[0]
+        rvx, rvy, rcos, rsin = a_r.tolist()
+        hvx, hvy, homega = a_h.tolist()
         alpha = arbitration(confidence(beliefs), self.params.blending)
-        speed = float(np.hypot(a_h[0], a_h[1]))
-        blend = alpha * speed * a_r[VELOCITY] + (1.0 - alpha) * a_h[:2]
-        norm = float(np.hypot(blend[0], blend[1]))
-        u = np.zeros(3)
+        speed = float(np.hypot(hvx, hvy))
+        # blend = alpha |a_h| a_r + (1 - alpha) a_h, rescaled to the user's speed
+        robot_part = alpha * speed
+        bx = robot_part * rvx + (1.0 - alpha) * hvx
+        by = robot_part * rvy + (1.0 - alpha) * hvy
+        norm = float(np.hypot(bx, by))
+        ux = uy = 0.0
         if norm > 1e-12:
-            u[:2] = blend * (speed / norm)
-        target_yaw = math.atan2(a_r[ROTATION][1], a_r[ROTATION][0])
-        yaw_error = wrap_angle(target_yaw - float(pose[2]))
+            scale = speed / norm
+            ux, uy = bx * scale, by * scale
+        target_yaw = math.atan2(rsin, rcos)
+        yaw_error = wrap_angle(target_yaw - yaw)
         sat = self.params.blending.yaw_saturation_rad
-        omega_r = abs(float(a_h[2])) * max(-1.0, min(1.0, yaw_error / sat))
-        u[2] = alpha * omega_r + (1.0 - alpha) * a_h[2]
-        return ControlOutput(u, a_h, np.eye(2), alpha, beliefs, a_r)
+        omega_r = abs(homega) * max(-1.0, min(1.0, yaw_error / sat))
+        omega = alpha * omega_r + (1.0 - alpha) * homega
+        u = np.array([ux, uy, omega])
+        return ControlOutput(u, a_h, _identity(), alpha, beliefs, a_r)
 
 
 class ObstacleAvoidance(Controller):
@@ -402,15 +454,25 @@ class ObstacleAvoidance(Controller):
         self, pose: FloatArray, a_h: FloatArray, context: StepContext, beliefs: FloatArray
     ) -> ControlOutput:
         prm = self.params.avoidance
-        p = pose[:2]
-        d = float(signed_distance(p, context.obstacle))
-        n = signed_distance_gradient(p, context.obstacle)
+        obstacle = context.obstacle
+        # `signed_distance` and its gradient on Python floats (one point per step):
+        # numpy's hypot as theirs, the distance and the unit outward normal (+x at
+        # the centre) from the same offset.
+        dx, dy = float(pose[0]) - obstacle.x_m, float(pose[1]) - obstacle.y_m
+        r = float(np.hypot(dx, dy))
+        d = r - obstacle.radius_m
+        nx, ny = (dx / r, dy / r) if r > 1e-12 else (1.0, 0.0)
         w = prm.max_attenuation * min(max(1.0 - d / prm.margin_m, 0.0), 1.0)
-        f_inv = np.eye(2)
-        if w > 0.0 and float(n @ a_h[:2]) < 0.0:
-            f_inv = f_inv - w * np.outer(n, n)
+        a_xy = a_h[:2]
+        if w > 0.0 and float(np.array([nx, ny]) @ a_xy) < 0.0:
+            # I - w n n^T
+            f_inv = np.array(
+                [1.0 - w * (nx * nx), 0.0 - w * (nx * ny), 0.0 - w * (ny * nx), 1.0 - w * (ny * ny)]
+            ).reshape(2, 2)
+        else:
+            f_inv = _identity()
         u = np.empty(3)
-        u[:2] = f_inv @ a_h[:2]
+        u[:2] = f_inv @ a_xy
         u[2] = a_h[2]
         return ControlOutput(u, a_h, f_inv, 0.0, beliefs, extras={"attenuation": w})
 

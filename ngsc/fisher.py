@@ -79,7 +79,7 @@ import numpy as np
 
 from ngsc.errors import InvalidParameterError
 from ngsc.geometry import Cylinder, signed_distance, signed_distance_gradient
-from ngsc.policy import GOAL, GRIPPER, OBSTACLE, STATE_DIM, VELOCITY, RobotPolicy
+from ngsc.policy import GOAL, GRIPPER, HEADING, OBSTACLE, STATE_DIM, VELOCITY, RobotPolicy
 from ngsc.types import FloatArray
 
 #: more samples than this per goal make a control step slower than any rate the study runs at
@@ -216,20 +216,35 @@ def lwr_smoother(diff: FloatArray, weights: FloatArray, ridge: float = 1e-10) ->
     fit is ``y ~ beta_0 + B (x - q)`` by weighted least squares, and
     ``beta_0 = e_0^T (X^T W X)^-1 X^T W y``.
     """
-    design = np.empty((*diff.shape[:2], 3))  # (Q, M, 3): [1, dx, dy]
+    return _smoother(_design(diff), weights, ridge * np.eye(3))
+
+
+def _design(diff: FloatArray) -> FloatArray:
+    """The LWR design rows ``[1, dx, dy]`` (Q, M, 3) of relative positions (Q, M, 2)."""
+    design = np.empty((*diff.shape[:2], 3))
     design[..., 0] = 1.0
     design[..., 1:] = diff
-    weighted_t = np.swapaxes(design * weights[:, :, None], 1, 2)  # (Q, 3, M)
-    a = weighted_t @ design + ridge * np.eye(3)
+    return design
+
+
+def _smoother(design: FloatArray, weights: FloatArray, ridge_matrix: FloatArray) -> FloatArray:
+    """`lwr_smoother` from the design rows (Q, M, 3) (`_design`); ``ridge_matrix`` is ridge I."""
+    weighted_t = (design * weights[:, :, None]).swapaxes(1, 2)  # (Q, 3, M)
+    a = weighted_t @ design + ridge_matrix
     # The first row of the inverse of the symmetric 3 x 3 normal matrix is its
-    # first cofactor row over the determinant; written out because a batched
-    # LAPACK solve of five 3 x 3 systems costs more than the rest of the fit.
-    c0 = a[:, 1, 1] * a[:, 2, 2] - a[:, 1, 2] ** 2
-    c1 = a[:, 0, 2] * a[:, 1, 2] - a[:, 0, 1] * a[:, 2, 2]
-    c2 = a[:, 0, 1] * a[:, 1, 2] - a[:, 0, 2] * a[:, 1, 1]
-    det = a[:, 0, 0] * c0 + a[:, 0, 1] * c1 + a[:, 0, 2] * c2
-    first_row = np.stack([c0, c1, c2], axis=1) / det[:, None]  # (Q, 3)
-    out: FloatArray = (first_row[:, None, :] @ weighted_t)[:, 0, :]
+    # first cofactor row over the determinant; written out on Python floats
+    # because a batched LAPACK solve of five 3 x 3 systems, or even numpy on
+    # their five-element columns, costs more than the rest of the fit.
+    first_row: list[float] = []  # (Q, 3), flat
+    for a00, a01, a02, _, a11, a12, _, _, a22 in a.reshape(-1, 9).tolist():
+        c0 = a11 * a22 - a12 * a12
+        c1 = a02 * a12 - a01 * a22
+        c2 = a01 * a12 - a02 * a11
+        det = a00 * c0 + a01 * c1 + a02 * c2
+        if det == 0.0:  # a degenerate fit: numpy's inf or nan, not ZeroDivisionError
+            det = np.float64(det)
+        first_row += (c0 / det, c1 / det, c2 / det)
+    out: FloatArray = (np.array(first_row).reshape(-1, 1, 3) @ weighted_t)[:, 0, :]
     return out
 
 
@@ -279,8 +294,12 @@ class FisherPlan:
     offsets: FloatArray
     #: sample positions relative to each query point, (5, N, 2)
     diff: FloatArray
+    #: LWR design rows [1, dx, dy] of ``diff``, (5, N, 3)
+    design: FloatArray
     #: Gaussian kernel weights, (5, N)
     kernel: FloatArray
+    #: the Tikhonov term ``ridge * I`` of the normal equations, (3, 3)
+    ridge_matrix: FloatArray
     #: LWR smoother, (5, N)
     smoother: FloatArray
     #: largest distance of a sample from p_t
@@ -293,10 +312,23 @@ class FisherPlan:
         if offsets.ndim != 2 or offsets.shape[1] != 2 or offsets.shape[0] < 3:
             raise InvalidParameterError(f"offsets must have shape (N >= 3, 2), got {offsets.shape}")
         diff = offsets[None, :, :] - (_STENCIL * params.fd_step_m)[:, None, :]
+        design = _design(diff)
         kernel = gaussian_kernel(diff, params.bandwidth_m)
-        smoother = lwr_smoother(diff, kernel, params.ridge)
+        ridge_matrix = params.ridge * np.eye(3)
+        smoother = _smoother(design, kernel, ridge_matrix)
         reach = float(np.hypot(offsets[:, 0], offsets[:, 1]).max())
-        return cls(params, offsets, diff, kernel, smoother, reach)
+        return cls(params, offsets, diff, design, kernel, ridge_matrix, smoother, reach)
+
+    def augmented_smoother(self, index: np.ndarray, weight: FloatArray) -> FloatArray:
+        """The smoother (5, N + K) of the samples and K additional points (`augment_points`).
+
+        The points sit at the positions of the samples ``index`` (K,), so
+        their design rows and kernel weights are those samples', times each
+        point's own ``weight`` (K,).
+        """
+        design = np.concatenate([self.design, self.design[:, index]], axis=1)
+        weights = np.concatenate([self.kernel, self.kernel[:, index] * weight], axis=1)
+        return _smoother(design, weights, self.ridge_matrix)
 
     @classmethod
     def sample(cls, params: FisherParams, rng: np.random.Generator) -> FisherPlan:
@@ -314,27 +346,37 @@ def make_spd(sym: FloatArray, floor: float) -> tuple[FloatArray, FloatArray]:
     vectorised numpy) costs several times more than the arithmetic.
     """
     flat = np.asarray(sym, dtype=float).reshape(-1, 4).tolist()
-    f_spd = np.empty((len(flat), 4))
-    f_inv = np.empty((len(flat), 4))
-    for k, (a, b, _, c) in enumerate(flat):
-        half_diff = 0.5 * (a - c)
-        mean = 0.5 * (a + c)
-        r = math.hypot(half_diff, b)
-        mag_lo = max(abs(mean - r), floor)  # |eigenvalue m - r|
-        mag_hi = max(abs(mean + r), floor)  # |eigenvalue m + r|, eigenvector v
-        if r > 0.0:
-            cos2, sin2 = half_diff / r, b / r
-        else:
-            cos2, sin2 = 1.0, 0.0
-        # v v^T = (I + [[cos 2t, sin 2t], [sin 2t, -cos 2t]]) / 2
-        vxx, vyy, vxy = 0.5 * (1.0 + cos2), 0.5 * (1.0 - cos2), 0.5 * sin2
-        d = mag_hi - mag_lo
-        f_spd[k] = (mag_lo + d * vxx, d * vxy, d * vxy, mag_lo + d * vyy)
-        inv_lo, inv_hi = floor / mag_lo, floor / mag_hi
-        d = inv_hi - inv_lo
-        f_inv[k] = (inv_lo + d * vxx, d * vxy, d * vxy, inv_lo + d * vyy)
+    f_spd: list[float] = []
+    f_inv: list[float] = []
+    for a, b, _, c in flat:
+        spd, inv = _spd_2x2(a, b, c, floor)
+        f_spd += spd
+        f_inv += inv
     shape = np.shape(sym)
-    return f_spd.reshape(shape), f_inv.reshape(shape)
+    return np.array(f_spd).reshape(shape), np.array(f_inv).reshape(shape)
+
+
+_Flat2x2 = tuple[float, float, float, float]
+
+
+def _spd_2x2(a: float, b: float, c: float, floor: float) -> tuple[_Flat2x2, _Flat2x2]:
+    """`make_spd` of one symmetric ``[[a, b], [b, c]]``: (F_spd, F_inv_scaled), row-major."""
+    half_diff = 0.5 * (a - c)
+    mean = 0.5 * (a + c)
+    r = math.hypot(half_diff, b)
+    mag_lo = max(abs(mean - r), floor)  # |eigenvalue m - r|
+    mag_hi = max(abs(mean + r), floor)  # |eigenvalue m + r|, eigenvector v
+    if r > 0.0:
+        cos2, sin2 = half_diff / r, b / r
+    else:
+        cos2, sin2 = 1.0, 0.0
+    # v v^T = (I + [[cos 2t, sin 2t], [sin 2t, -cos 2t]]) / 2
+    vxx, vyy, vxy = 0.5 * (1.0 + cos2), 0.5 * (1.0 - cos2), 0.5 * sin2
+    d = mag_hi - mag_lo
+    f_spd = (mag_lo + d * vxx, d * vxy, d * vxy, mag_lo + d * vyy)
+    inv_lo, inv_hi = floor / mag_lo, floor / mag_hi
+    d = inv_hi - inv_lo
+    return f_spd, (inv_lo + d * vxx, d * vxy, d * vxy, inv_lo + d * vyy)
 
 
 @dataclass(frozen=True)
@@ -410,13 +452,13 @@ def augment_points(
     along the pole as much as toward it.
     """
     # One point: Python floats cost less than numpy's calls (see `make_spd`).
-    px, py = float(position[0]), float(position[1])
+    px, py = position.tolist()
     dx, dy = px - obstacle.x_m, py - obstacle.y_m
     r = math.hypot(dx, dy)
     normal = np.array([dx / r, dy / r]) if r > 1e-12 else np.array([1.0, 0.0])
     d = (r - obstacle.radius_m) + (positions - position) @ normal
     ramp = 1.0 - d / params.augment_margin_m
-    index = np.flatnonzero(ramp > 0.0)
+    index = (ramp > 0.0).nonzero()[0]
     ramp = ramp[index]
     magnitude = params.augment_gain * ramp**params.augment_power
     target: FloatArray = magnitude[:, None] * normal
@@ -442,13 +484,12 @@ def compute_fisher(
     n_goals = goals.shape[0]
     positions = np.empty((offsets.shape[0] + 1, 2))  # s_t, then the N samples
     positions[0] = position
-    positions[1:] = position + offsets
+    np.add(position, offsets, out=positions[1:])
     m = positions.shape[0]
     states = np.empty((n_goals, m, STATE_DIM))
     states[:, :, GRIPPER] = positions
-    states[:, :, 2] = math.cos(yaw_rad)
-    states[:, :, 3] = math.sin(yaw_rad)
-    states[:, :, OBSTACLE] = obstacle.center
+    states[:, :, HEADING] = (math.cos(yaw_rad), math.sin(yaw_rad))
+    states[:, :, OBSTACLE] = (obstacle.x_m, obstacle.y_m)
     states[:, :, GOAL] = goals[:, None, :]
     actions = np.asarray(policy.actions(states.reshape(-1, STATE_DIM)), dtype=float)
     actions = actions.reshape(n_goals, m, -1)
@@ -456,7 +497,8 @@ def compute_fisher(
     x = positions[1:]
     y = actions[:, 1:, VELOCITY]
     # No sample can be within the margin when p_t is farther than margin + reach.
-    clearance = math.hypot(position[0] - obstacle.x_m, position[1] - obstacle.y_m)
+    px, py = position.tolist()
+    clearance = math.hypot(px - obstacle.x_m, py - obstacle.y_m)
     near = clearance - obstacle.radius_m < params.augment_margin_m + plan.reach_m
     smoother = plan.smoother
     if params.augment and near and params.augment_mode == "targets":
@@ -464,23 +506,37 @@ def compute_fisher(
     elif params.augment and near:
         extra = augment_points(x, position, obstacle, params)
         if extra.index.size:
-            # The fit over the samples and the additional points together: the
-            # points' relative positions are those of their samples, so the
-            # kernel weights come from the plan, times each point's own weight.
-            diff = np.concatenate([plan.diff, plan.diff[:, extra.index]], axis=1)
-            weights = np.concatenate(
-                [plan.kernel, plan.kernel[:, extra.index] * extra.weight], axis=1
-            )
-            smoother = lwr_smoother(diff, weights, params.ridge)
-            targets = np.broadcast_to(extra.target, (n_goals, *extra.target.shape))
-            y = np.concatenate([y, targets], axis=1)
-    pred = smoother @ y  # (G, 5, 2)
-    h = params.fd_step_m
-    # H[:, i, j] = d v_i / d p_j by central differences of the LWR model.
-    jac = np.empty((n_goals, 2, 2))
-    jac[:, :, 0] = pred[:, 1] - pred[:, 2]
-    jac[:, :, 1] = pred[:, 3] - pred[:, 4]
-    jac /= 2.0 * h
-    f_sym = 0.5 * (jac + np.swapaxes(jac, 1, 2))
-    f_spd, f_inv = make_spd(f_sym, params.eigen_floor_per_m)
-    return FisherResult(f_sym, f_spd, f_inv, pred[:, 0], robot_actions)
+            # The fit over the samples and the additional points together.
+            smoother = plan.augmented_smoother(extra.index, extra.weight)
+            n = y.shape[1]
+            targets = np.empty((n_goals, n + extra.index.size, 2))
+            targets[:, :n] = y
+            targets[:, n:] = extra.target
+            y = targets
+    pred = smoother @ y  # (G, 5, 2): the LWR velocity at each query point
+    # H[i, j] = d v_i / d p_j by central differences of the LWR model, then
+    # F_sym = (H + H^T) / 2 and F made SPD: 2 x 2 per goal, on Python floats.
+    step2 = 2.0 * params.fd_step_m
+    floor = params.eigen_floor_per_m
+    f_sym: list[float] = []
+    f_spd: list[float] = []
+    f_inv: list[float] = []
+    for _, plus_x, minus_x, plus_y, minus_y in pred.tolist():
+        h00 = (plus_x[0] - minus_x[0]) / step2
+        h10 = (plus_x[1] - minus_x[1]) / step2
+        h01 = (plus_y[0] - minus_y[0]) / step2
+        h11 = (plus_y[1] - minus_y[1]) / step2
+        # written as numpy's 0.5 * (H + H^T) evaluates it, element by element
+        a, b, c = 0.5 * (h00 + h00), 0.5 * (h01 + h10), 0.5 * (h11 + h11)
+        spd, inv = _spd_2x2(a, b, c, floor)
+        f_sym += (a, b, b, c)
+        f_spd += spd
+        f_inv += inv
+    shape = (n_goals, 2, 2)  # from flat lists: numpy reads those faster than nested ones
+    return FisherResult(
+        np.array(f_sym).reshape(shape),
+        np.array(f_spd).reshape(shape),
+        np.array(f_inv).reshape(shape),
+        pred[:, 0],
+        robot_actions,
+    )

@@ -132,6 +132,17 @@ def signed_distance(points: ArrayLike, cylinder: Cylinder) -> FloatArray:
     return np.hypot(p[..., 0] - cylinder.x_m, p[..., 1] - cylinder.y_m) - cylinder.radius_m
 
 
+def signed_distance_xy(x_m: float, y_m: float, cylinder: Cylinder) -> float:
+    """`signed_distance` of one point ``(x_m, y_m)``, as a Python float.
+
+    For code that needs one point per control step, where numpy's per-call
+    cost on a 2-vector exceeds the arithmetic. The value is `signed_distance`'s
+    bit for bit: the same differences and numpy's ``hypot`` (``math.hypot``
+    rounds differently in the last bit for some inputs).
+    """
+    return float(np.hypot(x_m - cylinder.x_m, y_m - cylinder.y_m)) - cylinder.radius_m
+
+
 def signed_distance_gradient(points: ArrayLike, cylinder: Cylinder) -> FloatArray:
     """Gradient of `signed_distance`: the unit outward normal, shape (..., 2).
 

@@ -99,7 +99,10 @@ Example::
 from __future__ import annotations
 
 import math
+from bisect import bisect_left, bisect_right
 from collections import deque
+from itertools import islice
+from operator import attrgetter, itemgetter
 
 import numpy as np
 
@@ -155,6 +158,12 @@ _BIAS_SHRINK = 0.5
 #: ... and its tolerance by this one, down to the floor
 _TOLERANCE_SHRINK = 0.8
 _TOLERANCE_FLOOR_M = 0.003
+
+#: the stick at rest, as it is before the first input
+_RELEASED = SimulatedInput(0.0, 0.0, 0.0, False, 0.0, 0.0, 0.0)
+#: the times (s) the buffers of views and of intentions are ordered by
+_TIME_S = attrgetter("time_s")
+_TIME_OF_INTENT = itemgetter(0)
 
 
 def _segment_clearance(px: float, py: float, gx: float, gy: float, cx: float, cy: float) -> float:
@@ -238,6 +247,14 @@ class SimulatedParticipant:
         cap = _CROSSOVER_DELAY_PHASE_RAD / lag_s
         self._correction_gain_per_s = min(traits.course_correction_gain_per_s, cap)
         self._effort_rate_per_s = min(_EFFORT_RATE_PER_S, cap)
+        # The motor noise's decay per step and the kick that keeps its sd at 1,
+        # and the fraction of the way to the intention the stick moves per step.
+        self._noise_decay = math.exp(-self._dt / traits.motor_noise_time_constant_s)
+        self._noise_kick = math.sqrt(1.0 - self._noise_decay * self._noise_decay)
+        if traits.command_smoothing_s > 0:
+            self._stick_follow = 1.0 - math.exp(-self._dt / traits.command_smoothing_s)
+        else:
+            self._stick_follow = 1.0
         self._trial_started = False
         #: trigger presses it made this trial (registered or not)
         self.presses = 0
@@ -249,12 +266,13 @@ class SimulatedParticipant:
         tr = self.traits
         self._t0 = view.time_s
         self._views: deque[ParticipantView] = deque([view])
+        #: (time, unit direction x, y, speed) it intended since this goal, as far back as the views
         self._intents: deque[tuple[float, float, float, float]] = deque()
         bias = self.rng.normal(0.0, 1.0, 2) * tr.perception_bias_sd_m
         self._bias = (float(bias[0]), float(bias[1]))
         self._tolerance_m = tr.tolerance_m
-        self._noise = [0.0, 0.0, 0.0]
-        self._stick = [0.0, 0.0, 0.0]
+        self._noise = (0.0, 0.0, 0.0)
+        self._stick = (0.0, 0.0, 0.0)
         self._mode_key: tuple[str, int | None] | None = None
         self._pending: tuple[float, int | None] | None = None
         self.presses = 0
@@ -273,19 +291,16 @@ class SimulatedParticipant:
         self._intents.clear()
 
     def _seen_view(self, t: float) -> tuple[ParticipantView, ParticipantView]:
-        """(the view of ``reaction_delay_s`` ago, the view a motion window before that)."""
-        delay = self.traits.reaction_delay_s
-        seen = self._views[0]
-        for v in reversed(self._views):
-            if v.time_s <= t - delay + 1e-9:
-                seen = v
-                break
-        earlier = self._views[0]
-        for v in reversed(self._views):
-            if v.time_s <= seen.time_s - _MOTION_WINDOW_S + 1e-9:
-                earlier = v
-                break
-        return seen, earlier
+        """(the view of ``reaction_delay_s`` ago, the view a motion window before that).
+
+        Each is the latest view at least that old, or the oldest view if none
+        is (the buffer is in time order, `act`).
+        """
+        views = self._views
+        i = bisect_right(views, t - self.traits.reaction_delay_s + 1e-9, key=_TIME_S)
+        seen = views[max(i - 1, 0)]
+        j = bisect_right(views, seen.time_s - _MOTION_WINDOW_S + 1e-9, key=_TIME_S)
+        return seen, views[max(j - 1, 0)]
 
     def act(self, view: ParticipantView) -> SimulatedInput:
         """The stick and trigger for this control step, from the delayed, noisy view."""
@@ -295,9 +310,9 @@ class SimulatedParticipant:
         dt = self._dt
         t = view.time_s
         views = self._views
-        if view.time_s < views[-1].time_s:
+        if t < views[-1].time_s:
             raise ParticipantConfigError(
-                f"views must come in time order, got {view.time_s} after {views[-1].time_s}"
+                f"views must come in time order, got {t} after {views[-1].time_s}"
             )
         views.append(view)
         horizon = t - tr.reaction_delay_s - _MOTION_WINDOW_S - 2 * dt
@@ -310,23 +325,23 @@ class SimulatedParticipant:
         u_miss, u_side = self.rng.random(2).tolist()
 
         # Motor noise: Ornstein-Uhlenbeck with unit stationary sd.
-        decay = math.exp(-dt / tr.motor_noise_time_constant_s)
-        kick = math.sqrt(1.0 - decay * decay)
-        for i in range(3):
-            self._noise[i] = decay * self._noise[i] + kick * z[5 + i]
+        decay, kick = self._noise_decay, self._noise_kick
+        n0, n1, n2 = self._noise
+        self._noise = (decay * n0 + kick * z[5], decay * n1 + kick * z[6], decay * n2 + kick * z[7])
 
         seen, earlier = self._seen_view(t)
         if t - self._t0 < tr.start_hesitation_s:
-            return SimulatedInput(0.0, 0.0, 0.0, False, 0.0, 0.0, 0.0)
+            return _RELEASED
 
         # Perception: where it believes the gripper is, and how it saw it move.
-        px = seen.gripper.x_m + self._bias[0] + tr.perception_noise_m * z[0]
-        py = seen.gripper.y_m + self._bias[1] + tr.perception_noise_m * z[1]
-        yaw_seen = seen.gripper.yaw_rad + _YAW_NOISE_RAD * z[2]
+        gripper, gripper_before = seen.gripper, earlier.gripper
+        px = gripper.x_m + self._bias[0] + tr.perception_noise_m * z[0]
+        py = gripper.y_m + self._bias[1] + tr.perception_noise_m * z[1]
+        yaw_seen = gripper.yaw_rad + _YAW_NOISE_RAD * z[2]
         window = seen.time_s - earlier.time_s
         if window > 0.5 * dt:
-            mvx = (seen.gripper.x_m - earlier.gripper.x_m) / window
-            mvy = (seen.gripper.y_m - earlier.gripper.y_m) / window
+            mvx = (gripper.x_m - gripper_before.x_m) / window
+            mvy = (gripper.y_m - gripper_before.y_m) / window
         else:
             mvx = mvy = 0.0
         motion_sd = _MOTION_NOISE_RELATIVE * math.hypot(mvx, mvy) + _MOTION_NOISE_FLOOR_M_S
@@ -340,7 +355,8 @@ class SimulatedParticipant:
             self._new_mode()
             self._mode_key = key
 
-        self._resolve_press(t, seen, mode)
+        if self._pending is not None:
+            self._resolve_press(t, seen, mode, *self._pending)
 
         # Where to go and how fast.
         speed = 0.0
@@ -358,9 +374,10 @@ class SimulatedParticipant:
                 dx, dy = self._plan(px, py, gx, gy, seen, u_side)
                 fraction = min(max(dist / tr.slowdown_radius_m, _MIN_APPROACH_FRACTION), 1.0)
                 speed = min(tr.preferred_speed_m_s, seen.max_speed_m_s) * fraction
-        self._intents.append((t, dx, dy, speed))
-        while self._intents and self._intents[0][0] < horizon:
-            self._intents.popleft()
+        intents = self._intents
+        intents.append((t, dx, dy, speed))
+        while intents and intents[0][0] < horizon:
+            intents.popleft()
 
         if speed > 0.0:
             self._correct(seen, earlier, mvx, mvy)
@@ -376,18 +393,17 @@ class SimulatedParticipant:
         want_wz, aligned = self._yaw(mode, px, py, goal, yaw_seen, dist, seen)
 
         # The stick lags the intention, and wobbles in proportion to it.
-        if tr.command_smoothing_s > 0:
-            a = 1.0 - math.exp(-dt / tr.command_smoothing_s)
-        else:
-            a = 1.0
-        stick = self._stick
-        stick[0] += a * (want_x - stick[0])
-        stick[1] += a * (want_y - stick[1])
-        stick[2] += a * (want_wz - stick[2])
-        planar = math.hypot(stick[0], stick[1])
-        vx = stick[0] + tr.motor_noise * planar * self._noise[0]
-        vy = stick[1] + tr.motor_noise * planar * self._noise[1]
-        wz = stick[2] + tr.motor_noise * abs(stick[2]) * self._noise[2]
+        a = self._stick_follow
+        s0, s1, s2 = self._stick
+        s0 += a * (want_x - s0)
+        s1 += a * (want_y - s1)
+        s2 += a * (want_wz - s2)
+        self._stick = (s0, s1, s2)
+        planar = math.hypot(s0, s1)
+        n0, n1, n2 = self._noise
+        vx = s0 + tr.motor_noise * planar * n0
+        vy = s1 + tr.motor_noise * planar * n1
+        wz = s2 + tr.motor_noise * abs(s2) * n2
         vmax, wmax = seen.max_speed_m_s, seen.max_yaw_rate_rad_s
         v = math.hypot(vx, vy)
         if v > vmax:
@@ -412,22 +428,20 @@ class SimulatedParticipant:
     def _mode(self, seen: ParticipantView) -> tuple[str, tuple[float, float] | None]:
         """(what it is doing, its goal): pick the red object, place it, drop a wrong one, done."""
         held = seen.grasped_index
-        place = (float(seen.place_m[0]), float(seen.place_m[1]))
+        qx, qy = seen.place_m.tolist()
         if held is None:
-            obj = seen.object_positions_m[seen.target_index]
-            ox, oy = float(obj[0]), float(obj[1])
-            if math.hypot(ox - place[0], oy - place[1]) <= self.traits.tolerance_m:
+            ox, oy = seen.object_positions_m[seen.target_index].tolist()
+            if math.hypot(ox - qx, oy - qy) <= self.traits.tolerance_m:
                 return "done", None
             return "pick", (ox, oy)
         if held == seen.target_index:
-            return "place", place
+            return "place", (qx, qy)
         return "drop", None
 
-    def _resolve_press(self, t: float, seen: ParticipantView, mode: str) -> None:
-        """Decide, from what it now sees, whether its last press worked."""
-        if self._pending is None:
-            return
-        pressed_at, held_before = self._pending
+    def _resolve_press(
+        self, t: float, seen: ParticipantView, mode: str, pressed_at: float, held_before: int | None
+    ) -> None:
+        """Decide, from what it now sees, whether its press at ``pressed_at`` worked."""
         changed = seen.time_s >= pressed_at and seen.grasped_index != held_before
         if changed:
             self._pending = None
@@ -451,7 +465,7 @@ class SimulatedParticipant:
         self, px: float, py: float, gx: float, gy: float, seen: ParticipantView, u_side: float
     ) -> tuple[float, float]:
         """The unit direction it intends: straight to the goal, or around the pole by its margin."""
-        cx, cy = float(seen.obstacle_center_m[0]), float(seen.obstacle_center_m[1])
+        cx, cy = seen.obstacle_center_m.tolist()
         r_obs = seen.obstacle_radius_m
         # A goal next to the pole cannot be reached with a margin larger than
         # its own clearance; a person accepts coming that close to it.
@@ -499,17 +513,19 @@ class SimulatedParticipant:
         leak = dt / _CORRECTION_LEAK_S
         self._correction[0] -= leak * self._correction[0]
         self._correction[1] -= leak * self._correction[1]
-        # The intentions that produced the motion it sees: those of the same interval.
-        sx = sy = ss = 0.0
-        count = 0
-        for ti, dxi, dyi, si in self._intents:
-            if earlier.time_s - 1e-9 <= ti <= seen.time_s + 1e-9:
-                if si <= 0.0:
-                    return
-                sx, sy, ss = sx + dxi, sy + dyi, ss + si
-                count += 1
+        # The intentions that produced the motion it sees: those of the same
+        # interval (the buffer is in time order, `act`).
+        intents = self._intents
+        first = bisect_left(intents, earlier.time_s - 1e-9, key=_TIME_OF_INTENT)
+        end = bisect_right(intents, seen.time_s + 1e-9, key=_TIME_OF_INTENT)
+        count = end - first
         if count < 2:
             return
+        sx = sy = ss = 0.0
+        for _, dxi, dyi, si in islice(intents, first, end):
+            if si <= 0.0:
+                return
+            sx, sy, ss = sx + dxi, sy + dyi, ss + si
         mean_dir = math.hypot(sx, sy) / count
         # While it was turning, the motion lags any one intention: no verdict.
         if mean_dir < 0.9:

@@ -2,6 +2,14 @@
 
 The view is the screen and the stick, nothing else: there is deliberately
 no field that could carry beliefs, F^-1, alpha or robot actions.
+
+A trial's views come from its `Observation`s through one `ObservationViews`
+(as `study.participants.script.ParticipantScript` does), which checks what
+is fixed for the trial (the pole, the place, the joystick's limits) once and
+what changes every step (time, gripper, objects, held object) every step::
+
+    views = ObservationViews(joystick)
+    view = views(observation)      # each control step
 """
 
 from __future__ import annotations
@@ -12,28 +20,44 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ngsc.geometry import Environment, Pose
+from ngsc.geometry import Cylinder, Environment, Pose
 from ngsc.types import FloatArray
 from study.devices.base import Observation
 from study.devices.mapping import JoystickMapping
 from study.errors import ParticipantConfigError
 
 
-def _readonly(a: ArrayLike, shape: tuple[int | None, ...], name: str) -> FloatArray:
-    """``a`` as a read-only float array of ``shape`` (None: any length)."""
+def _readonly(a: ArrayLike, ndim: int, name: str) -> FloatArray:
+    """``a`` as a read-only float array of points: shape (2,) if ``ndim`` is 1, (n, 2) if 2."""
     v = np.array(a, dtype=float)
-    fits = v.ndim == len(shape) and all(
-        n is None or n == m for n, m in zip(shape, v.shape, strict=True)
-    )
-    # Three of these run every control step: a Python loop over the handful
-    # of floats costs a fraction of numpy's isfinite-and-reduce.
-    if not fits:
-        want = "(" + ", ".join("n" if n is None else str(n) for n in shape) + ")"
+    if v.ndim != ndim or v.shape[-1] != 2:
+        want = "(2)" if ndim == 1 else "(n, 2)"
         raise ParticipantConfigError(f"{name} must have shape {want}, got {v.shape}")
+    # This runs every control step: a Python loop over the handful of floats
+    # costs a fraction of numpy's isfinite-and-reduce.
     if not all(map(math.isfinite, v.ravel().tolist())):
         raise ParticipantConfigError(f"{name} must be finite, got {v.tolist()}")
     v.setflags(write=False)
     return v
+
+
+def _checked_step(
+    time_s: float, objects: ArrayLike, target_index: int, grasped_index: int | None
+) -> FloatArray:
+    """The checks of what changes every step; the objects as a read-only (n, 2) array."""
+    if not math.isfinite(time_s):
+        raise ParticipantConfigError(f"time_s must be finite, got {time_s}")
+    positions = _readonly(objects, 2, "object_positions_m")
+    n = positions.shape[0]
+    if n < 1:
+        raise ParticipantConfigError("object_positions_m must hold at least one object")
+    if not 0 <= target_index < n:
+        raise ParticipantConfigError(f"target_index must be in [0, {n - 1}], got {target_index}")
+    if grasped_index is not None and not 0 <= grasped_index < n:
+        raise ParticipantConfigError(
+            f"grasped_index must be None or in [0, {n - 1}], got {grasped_index}"
+        )
+    return positions
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,7 +66,8 @@ class ParticipantView:
 
     Positions in metres in the table frame; ``gripper`` is the reached pose.
     ``grasped_index`` is the object the gripper holds, or None. There is
-    deliberately no field for beliefs, F^-1, alpha or robot actions.
+    deliberately no field for beliefs, F^-1, alpha or robot actions. The
+    arrays are read-only copies; every value is checked (finite, in range).
     """
 
     time_s: float
@@ -61,48 +86,56 @@ class ParticipantView:
     max_yaw_rate_rad_s: float
 
     def __post_init__(self) -> None:
-        if not math.isfinite(self.time_s):
-            raise ParticipantConfigError(f"time_s must be finite, got {self.time_s}")
-        objects = _readonly(self.object_positions_m, (None, 2), "object_positions_m")
-        n = objects.shape[0]
-        if n < 1:
-            raise ParticipantConfigError("object_positions_m must hold at least one object")
+        objects = _checked_step(
+            self.time_s, self.object_positions_m, self.target_index, self.grasped_index
+        )
         object.__setattr__(self, "object_positions_m", objects)
         object.__setattr__(
-            self, "obstacle_center_m", _readonly(self.obstacle_center_m, (2,), "obstacle_center_m")
+            self, "obstacle_center_m", _readonly(self.obstacle_center_m, 1, "obstacle_center_m")
         )
-        object.__setattr__(self, "place_m", _readonly(self.place_m, (2,), "place_m"))
-        if not 0 <= self.target_index < n:
-            raise ParticipantConfigError(
-                f"target_index must be in [0, {n - 1}], got {self.target_index}"
-            )
-        if self.grasped_index is not None and not 0 <= self.grasped_index < n:
-            raise ParticipantConfigError(
-                f"grasped_index must be None or in [0, {n - 1}], got {self.grasped_index}"
-            )
+        object.__setattr__(self, "place_m", _readonly(self.place_m, 1, "place_m"))
         for name in ("obstacle_radius_m", "max_speed_m_s", "max_yaw_rate_rad_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ParticipantConfigError(f"{name} must be > 0, got {value}")
 
+    def _at_step(
+        self,
+        time_s: float,
+        gripper: Pose,
+        grasped_index: int | None,
+        object_positions_m: ArrayLike,
+        target_index: int,
+    ) -> ParticipantView:
+        """This view's pole, place and joystick limits (checked already) with another step's rest.
+
+        The step's values get the checks `__post_init__` gives them; the
+        shared ones are not checked again (`ObservationViews`).
+        """
+        objects = _checked_step(time_s, object_positions_m, target_index, grasped_index)
+        # Built past __init__ so that the shared parts keep their checked
+        # read-only arrays instead of being copied and checked again.
+        view = object.__new__(ParticipantView)
+        view.__dict__.update(self.__dict__)
+        view.__dict__.update(
+            time_s=time_s,
+            gripper=gripper,
+            grasped_index=grasped_index,
+            object_positions_m=objects,
+            target_index=target_index,
+        )
+        return view
+
     @classmethod
     def from_observation(
         cls, observation: Observation, joystick: JoystickMapping
     ) -> ParticipantView:
-        """The view of a trial loop's `Observation` at the protocol's joystick mapping."""
-        x, y, yaw = (float(v) for v in observation.gripper)
-        return cls(
-            time_s=float(observation.t_s),
-            gripper=Pose(x, y, yaw),
-            grasped_index=observation.held,
-            object_positions_m=np.asarray(observation.objects, dtype=float),
-            target_index=observation.target_index,
-            obstacle_center_m=observation.obstacle.center,
-            obstacle_radius_m=observation.obstacle.radius_m,
-            place_m=observation.place.center,
-            max_speed_m_s=joystick.max_speed_m_s,
-            max_yaw_rate_rad_s=joystick.max_yaw_rate_rad_s,
-        )
+        """The view of a trial loop's `Observation` at the protocol's joystick mapping.
+
+        For the views of a whole trial use one `ObservationViews`: it gives
+        the same views and checks the trial's fixed parts only once.
+        """
+        return ObservationViews(joystick)(observation)
 
     @classmethod
     def from_environment(
@@ -131,6 +164,52 @@ class ParticipantView:
             max_speed_m_s=max_speed_m_s,
             max_yaw_rate_rad_s=max_yaw_rate_rad_s,
         )
+
+
+class ObservationViews:
+    """The `ParticipantView`s of one trial's `Observation`s at ``joystick``'s limits.
+
+    Every view is checked as a `ParticipantView` is, but what stays the
+    same from one observation to the next (the same pole and place
+    `Cylinder`, the joystick's limits) is checked once: the views share its
+    read-only arrays until an observation brings another pole or place.
+    """
+
+    def __init__(self, joystick: JoystickMapping) -> None:
+        self.joystick = joystick
+        #: the last fully checked view, whose fixed parts the next views share
+        self._fixed: ParticipantView | None = None
+        self._obstacle: Cylinder | None = None
+        self._place: Cylinder | None = None
+
+    def __call__(self, observation: Observation) -> ParticipantView:
+        """The view of ``observation``."""
+        x, y, yaw = np.asarray(observation.gripper, dtype=float).tolist()
+        time_s = float(observation.t_s)
+        gripper = Pose(x, y, yaw)
+        fixed = self._fixed
+        if (
+            fixed is not None
+            and observation.obstacle is self._obstacle
+            and observation.place is self._place
+        ):
+            return fixed._at_step(
+                time_s, gripper, observation.held, observation.objects, observation.target_index
+            )
+        view = ParticipantView(
+            time_s=time_s,
+            gripper=gripper,
+            grasped_index=observation.held,
+            object_positions_m=observation.objects,
+            target_index=observation.target_index,
+            obstacle_center_m=observation.obstacle.center,
+            obstacle_radius_m=observation.obstacle.radius_m,
+            place_m=observation.place.center,
+            max_speed_m_s=self.joystick.max_speed_m_s,
+            max_yaw_rate_rad_s=self.joystick.max_yaw_rate_rad_s,
+        )
+        self._fixed, self._obstacle, self._place = view, observation.obstacle, observation.place
+        return view
 
 
 @dataclass(frozen=True)
@@ -173,11 +252,9 @@ class SimulatedInput:
         these back into the same directions. Axes the mapping does not use
         read 0, like a stick at rest.
         """
-        axes = [0.0] * (max(joystick.vx.axis, joystick.vy.axis, joystick.wz.axis) + 1)
-        for mapped, value in (
-            (joystick.vx, self.roll),
-            (joystick.vy, self.pitch),
-            (joystick.wz, self.twist),
-        ):
-            axes[mapped.axis] = -value if mapped.invert else value
+        vx, vy, wz = joystick.vx, joystick.vy, joystick.wz
+        axes = [0.0] * (max(vx.axis, vy.axis, wz.axis) + 1)
+        axes[vx.axis] = -self.roll if vx.invert else self.roll
+        axes[vy.axis] = -self.pitch if vy.invert else self.pitch
+        axes[wz.axis] = -self.twist if wz.invert else self.twist
         return axes

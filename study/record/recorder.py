@@ -19,6 +19,7 @@ attempt is still ``running``.
 from __future__ import annotations
 
 import json
+import json.encoder
 import math
 import operator
 import time
@@ -36,6 +37,8 @@ from study.record.schema import EVENT_KINDS, OUTCOMES, PHASES, SAMPLE_COLUMN_NAM
 
 Outcome = Literal["success", "timeout"]
 
+#: how the JSON encoder (``ensure_ascii``, the default) quotes a string
+_quote = json.encoder.encode_basestring_ascii
 #: a buffered row from a column -> value mapping, in the declared column order
 _SAMPLE_ROW = operator.itemgetter(*SAMPLE_COLUMN_NAMES)
 
@@ -80,6 +83,59 @@ class TrialOutcome:
             math.isfinite(self.duration_s) and self.duration_s >= 0
         ):
             raise ValueError(f"duration_s must be finite and >= 0 or None, got {self.duration_s}")
+
+
+def _json_floats(values: list[float]) -> str:
+    """``json.dumps`` of a list of finite floats, without the encoder's per-call setup.
+
+    The same text: the JSON encoder writes a finite float as ``float.__repr__``
+    and separates items by ``", "``.
+    """
+    return "[" + ", ".join(map(float.__repr__, values)) + "]"
+
+
+_FLOAT64 = np.dtype(np.float64)
+
+
+def _json_object(values: Mapping[str, float]) -> str:
+    """``json.dumps({k: float(v)})`` of string keys and finite values, without its setup.
+
+    The same text (keys as the encoder quotes them, ``float.__repr__``,
+    ``", "`` and ``": "``); anything else goes to ``json.dumps``.
+    """
+    items = [(k, float(v)) for k, v in values.items()]
+    if all(type(k) is str and math.isfinite(v) for k, v in items):
+        return "{" + ", ".join(f"{_quote(k)}: {v!r}" for k, v in items) + "}"
+    return json.dumps(dict(items))
+
+
+def _float_list(values: Any, n: int | None) -> list[float] | None:
+    """A float64 array of ``n`` elements (any ``n`` if None) as Python floats; None otherwise."""
+    if type(values) is np.ndarray and values.dtype == _FLOAT64 and n in (None, values.size):
+        out: list[float] = values.ravel().tolist()
+        return out
+    return None
+
+
+_ControlValues = tuple[
+    list[float], list[float], list[float], list[float] | None, list[float], list[float]
+]
+
+
+def _read_control(pose: Any, output: ngsc.ControlOutput) -> _ControlValues | None:
+    """(pose, user, command, robot action, F_inv, beliefs) as Python floats, if all are
+    float64 arrays of `TrialRecorder.sample`'s sizes (as the controllers make them)."""
+    xyz = _float_list(pose, 3)
+    user = _float_list(output.user_command, 3)
+    command = _float_list(output.command, 3)
+    f = _float_list(output.F_inv, 4)
+    b = _float_list(output.beliefs, None)
+    robot = None if output.robot_action is None else _float_list(output.robot_action, 4)
+    if xyz is None or user is None or command is None or f is None or b is None:
+        return None
+    if robot is None and output.robot_action is not None:
+        return None
+    return xyz, user, command, robot, f, b
 
 
 def _floats(name: str, values: Any, n: int | None) -> list[float]:
@@ -153,11 +209,11 @@ class TrialRecorder:
         """
         if phase not in PHASES:
             raise ValueError(f"sample phase must be 'pick' or 'place', got {phase!r}")
-        x, y, yaw = _floats("pose", pose, 3)
-        uvx, uvy, uwz = _floats("user", user, 3)
-        cvx, cvy, cwz = _floats("command", command, 3)
-        robot = [None] * 4 if robot_action is None else _floats("robot_action", robot_action, 4)
-        fxx, fxy, _fyx, fyy = _floats("f_inv", f_inv, 4)
+        xyz = _floats("pose", pose, 3)
+        user_v = _floats("user", user, 3)
+        command_v = _floats("command", command, 3)
+        robot = None if robot_action is None else _floats("robot_action", robot_action, 4)
+        f = _floats("f_inv", f_inv, 4)
         b = _floats("beliefs", beliefs, None)
         scalars = {
             "t_s": float(t_s),
@@ -170,6 +226,44 @@ class TrialRecorder:
         for name, value in scalars.items():
             if not math.isfinite(value):
                 raise ValueError(f"sample {name} must be finite, got {value}")
+        self._append(
+            scalars["t_s"],
+            phase,
+            xyz,
+            user_v,
+            command_v,
+            robot,
+            scalars["alpha"],
+            f,
+            b,
+            grasped,
+            scalars["obstacle_distance_m"],
+            period,
+            extras,
+        )
+
+    def _append(
+        self,
+        t_s: float,
+        phase: str,
+        pose: list[float],
+        user: list[float],
+        command: list[float],
+        robot_action: list[float] | None,
+        alpha: float,
+        f_inv: list[float],
+        beliefs: list[float],
+        grasped: bool,
+        obstacle_distance_m: float,
+        loop_period_s: float | None,
+        extras: Mapping[str, float] | None,
+    ) -> None:
+        """Buffer one row of values already checked (Python floats, finite)."""
+        x, y, yaw = pose
+        uvx, uvy, uwz = user
+        cvx, cvy, cwz = command
+        robot = [None] * 4 if robot_action is None else robot_action
+        fxx, fxy, _fyx, fyy = f_inv
         # One row in the declared column order (`study.record.schema.SAMPLE_COLUMNS`):
         # the write path hands it to the driver as it is.
         self.samples.append(
@@ -177,7 +271,7 @@ class TrialRecorder:
                 {
                     "trial_id": self.trial_id,
                     "step": len(self.samples),
-                    "t_s": scalars["t_s"],
+                    "t_s": t_s,
                     "phase": phase,
                     "x_m": x,
                     "y_m": y,
@@ -192,17 +286,15 @@ class TrialRecorder:
                     "robot_vy": robot[1],
                     "robot_rot_cos": robot[2],
                     "robot_rot_sin": robot[3],
-                    "alpha": scalars["alpha"],
+                    "alpha": alpha,
                     "f_inv_xx": fxx,
                     "f_inv_xy": fxy,
                     "f_inv_yy": fyy,
-                    "beliefs": json.dumps(b),
-                    "extras": None
-                    if not extras
-                    else json.dumps({k: float(v) for k, v in extras.items()}),
+                    "beliefs": _json_floats(beliefs),
+                    "extras": None if not extras else _json_object(extras),
                     "grasped": bool(grasped),
-                    "obstacle_distance_m": scalars["obstacle_distance_m"],
-                    "loop_period_s": period,
+                    "obstacle_distance_m": obstacle_distance_m,
+                    "loop_period_s": loop_period_s,
                 }
             )
         )
@@ -222,7 +314,28 @@ class TrialRecorder:
         obstacle_distance_m: float,
         loop_period_s: float | None,
     ) -> None:
-        """`sample` from an `ngsc.ControlOutput` (the controller's step result)."""
+        """`sample` from an `ngsc.ControlOutput` (the controller's step result).
+
+        The same row as `sample` with the same checks, read faster where the
+        values are what the controllers make: float64 arrays of the sizes
+        `sample` asks for are read as they are and all their values checked
+        to be finite in one pass. Anything else, or a value that fails the
+        check, goes through `sample` (which names the problem).
+        """
+        read = _read_control(pose, output) if phase in PHASES else None
+        if read is not None:
+            t, alpha, distance = float(t_s), float(output.alpha), float(obstacle_distance_m)
+            period = None if loop_period_s is None else float(loop_period_s)
+            xyz, user, command, robot, f, b = read
+            values = [*xyz, *user, *command, *(robot or ()), *f, *b, t, alpha, distance]
+            if period is not None:
+                values.append(period)
+            if all(map(math.isfinite, values)):
+                self._append(
+                    t, phase, xyz, user, command, robot, alpha, f, b, grasped, distance, period,
+                    output.extras,
+                )  # fmt: skip
+                return
         self.sample(
             t_s=t_s,
             phase=phase,

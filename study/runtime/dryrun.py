@@ -83,6 +83,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import datetime as dt
+import gc
 import json
 import multiprocessing
 import os
@@ -312,7 +313,13 @@ def run_participant_to_end(
 ) -> str | None:
     """Worker: run ``code``'s pending trials until none is left (or it keeps failing); the error.
 
-    KeyboardInterrupt (a stop request, `_Stop`) propagates.
+    KeyboardInterrupt (a stop request, `_Stop`) propagates. Once the runner
+    is open, everything allocated so far (modules, the scene, the policy) is
+    moved out of the garbage collector's generations (`gc.freeze`): the
+    collections that the trials' many small objects set off then no longer
+    walk those hundreds of thousands of objects every time. They are handed
+    back (`gc.unfreeze`) at the end, so a long-lived worker (a sweep's) that
+    runs one participant after another leaks nothing.
     """
     from study.runtime.session import run_participant
 
@@ -321,6 +328,8 @@ def run_participant_to_end(
     error: str | None = None
     try:
         runner.open()
+        gc.collect()
+        gc.freeze()
         while True:
             summary = run_participant(db, code, runner, pf, rescue_dir=rescue_dir)
             if summary.remaining == 0:
@@ -334,6 +343,7 @@ def run_participant_to_end(
     except Exception as e:  # reported by the parent; the database has the attempts
         error = " ".join(f"{type(e).__name__}: {e}".split())
     finally:
+        gc.unfreeze()
         runner.close()
     return error
 

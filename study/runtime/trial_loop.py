@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ngsc.controllers import Controller, StepContext
-from ngsc.geometry import Environment, signed_distance
+from ngsc.geometry import Environment, signed_distance_xy
 from ngsc.task import (
     TaskRules,
     clip_to_workspace,
@@ -224,7 +224,9 @@ MESSAGE_ABORT_HINT = "press X in the participant's window to abort the trial"
 
 @dataclass
 class _State:
-    cmd_pose: np.ndarray
+    #: the commanded pose [x_m, y_m, yaw_rad]
+    cmd_pose: list[float]
+    #: the pose the arm reached [x_m, y_m, yaw_rad] (what the controller sees next)
     pose: np.ndarray
     phase_start: np.ndarray
     t_s: float = 0.0
@@ -255,7 +257,7 @@ def run_trial(
     """
     dt = 1.0 / config.rate_hz
     pose = scene.move_gripper(env.start.x_m, env.start.y_m, env.start.yaw_rad)
-    st = _State(cmd_pose=env.start.as_array(), pose=pose, phase_start=pose[:2].copy())
+    st = _State(cmd_pose=env.start.as_array().tolist(), pose=pose, phase_start=pose[:2].copy())
     pacer = Pacer(config.rate_hz, config.spin_s, clock, sleep) if config.realtime else None
     monitor = RateMonitor(config.rate_hz) if config.realtime else None
     slow_below_hz = SLOW_FRACTION * config.rate_hz
@@ -264,6 +266,7 @@ def run_trial(
     paused_s = 0.0
     last_wall: float | None = None
     rules = config.rules
+    context: StepContext | None = None
 
     def observe() -> Observation:
         return Observation(
@@ -337,30 +340,30 @@ def run_trial(
         else:
             st.t_s = st.step * dt
         command = np.asarray(action.command, dtype=float)
-        if st.first_input_s is None and (bool(np.any(command != 0.0)) or action.grasp):
+        if st.first_input_s is None and (bool(command.any()) or action.grasp):
             st.first_input_s = st.t_s
             recorder.event("first_input", st.t_s)
         held = scene.held
-        if held is None:
-            goals = scene.object_positions()
-        else:
-            goals = env.place.center[None, :]
-        ctx = StepContext(goals, env.obstacle, st.phase_start)
-        out = controller.step(st.pose, command, ctx)
-        st.cmd_pose[:2] = clip_to_workspace(
-            rules,
-            float(st.cmd_pose[0] + out.command[0] * dt),
-            float(st.cmd_pose[1] + out.command[1] * dt),
-        )
-        st.cmd_pose[2] += out.command[2] * dt
+        if context is None:
+            # The goals and the phase's start change only on a trigger pull (a grasp
+            # or a release); so does the context, which checks them once.
+            goals = scene.object_positions() if held is None else env.place.center[None, :]
+            context = StepContext(goals, env.obstacle, st.phase_start)
+        # the trusted path: st.pose is the reached pose, finite; the device's command is checked
+        out = controller.step_trusted(st.pose, command, context)
+        ux, uy, uw = out.command.tolist()
+        x, y, yaw = st.cmd_pose
+        x, y = clip_to_workspace(rules, x + ux * dt, y + uy * dt)
+        st.cmd_pose = [x, y, yaw + uw * dt]
         st.pose = scene.move_gripper(*st.cmd_pose)
+        reached_x, reached_y, _ = st.pose.tolist()
         recorder.record_control(
             t_s=st.t_s,
             phase="pick" if held is None else "place",
             pose=st.pose,
             output=out,
             grasped=held is not None,
-            obstacle_distance_m=float(signed_distance(st.pose[:2], env.obstacle)),
+            obstacle_distance_m=signed_distance_xy(reached_x, reached_y, env.obstacle),
             loop_period_s=period,
         )
         st.step += 1
@@ -377,6 +380,7 @@ def run_trial(
         if on_step is not None:
             on_step(st.step)
         if action.grasp:
+            context = None
             done = _trigger(scene, env, recorder, config, st)
             if done:
                 return TrialOutcome("success", _duration(st), _timing(monitor))

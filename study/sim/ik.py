@@ -76,12 +76,21 @@ _L1 = math.hypot(*_UPPER)
 _L2 = math.hypot(*_FORE)
 _A1 = math.atan2(*_UPPER)
 _A2 = math.atan2(*_FORE)
+# Per-call constants, folded once: the same operations in the same order as
+# written out in `panda_ik_joints`, so the joints are bit for bit those of the
+# unfolded expressions.
+_L1_SQ, _L2_SQ = _L1 * _L1, _L2 * _L2
+_TWO_L1_L2 = 2.0 * _L1 * _L2
+_A2_MINUS_A1 = _A2 - _A1
+_QUARTER_TURN = math.pi / 4
+#: joint 7's candidates are the hand's yaw plus these whole half turns
+_HALF_TURNS = tuple(k * math.pi for k in (-2, -1, 0, 1, 2))
 #: joint limits of the 7 arm joints (URDF)
 JOINT_LOWER = np.array([-2.9671, -1.8326, -2.9671, -3.1416, -2.9671, -0.0873, -2.9671])
 JOINT_UPPER = np.array([2.9671, 1.8326, 2.9671, 0.0, 2.9671, 3.8223, 2.9671])
 _LOWER = JOINT_LOWER.tolist()
-_UPPER = JOINT_UPPER.tolist()
-_Q7_LOWER, _Q7_UPPER = _LOWER[6], _UPPER[6]
+_UPPER_LIMIT = JOINT_UPPER.tolist()
+_Q7_LOWER, _Q7_UPPER = _LOWER[6], _UPPER_LIMIT[6]
 ARM_JOINTS = tuple(range(7))
 _ARM_JOINT_LIST = list(ARM_JOINTS)
 FINGER_JOINTS = (9, 10)
@@ -101,22 +110,49 @@ def panda_ik(
     ``q7_now`` (a twist past the limit flips the hand, which looks the same).
     Unreachable poses give joints clamped to their limits.
     """
+    return np.array(panda_ik_joints(wx_m, wy_m, wz_m, world_yaw_rad, q7_now))
+
+
+def panda_ik_joints(
+    wx_m: float, wy_m: float, wz_m: float, world_yaw_rad: float, q7_now: float
+) -> list[float]:
+    """`panda_ik` as a list of 7 Python floats (what the scene hands PyBullet every step).
+
+    Python floats throughout: this runs every control step, and numpy's
+    per-call overhead on seven numbers would be most of its cost.
+    """
     r = math.hypot(wx_m, wy_m)
     q1 = math.atan2(wy_m, wx_m)
     wr = r - _FLANGE_OFFSET_M
     wh = wz_m + _HAND_DROP_M - _SHOULDER_M
-    c = (wr * wr + wh * wh - _L1 * _L1 - _L2 * _L2) / (2.0 * _L1 * _L2)
+    # law of cosines at the elbow: (wr^2 + wh^2 - L1^2 - L2^2) / (2 L1 L2)
+    c = (wr * wr + wh * wh - _L1_SQ - _L2_SQ) / _TWO_L1_L2
     d = math.acos(min(1.0, max(-1.0, c)))
     lean1 = math.atan2(wr, wh) - math.atan2(_L2 * math.sin(d), _L1 + _L2 * math.cos(d))
     q2 = lean1 - _A1
-    q4 = _A2 - _A1 - d
+    q4 = _A2_MINUS_A1 - d
     q6 = q2 - q4
-    # hand yaw = q1 - q7 + pi/4 (the hand is mounted at -pi/4 on the flange)
-    base = wrap_angle(q1 + math.pi / 4 - world_yaw_rad)
-    candidates = [base + k * math.pi for k in (-2, -1, 0, 1, 2)]
-    inside = [q for q in candidates if _Q7_LOWER <= q <= _Q7_UPPER]
-    q7 = min(inside, key=lambda q: abs(q - q7_now))
-    # Clipped on Python floats: this runs every control step, and numpy's
-    # per-call overhead on seven numbers is most of the function's cost.
-    q = [q1, q2, 0.0, q4, 0.0, q6, q7]
-    return np.array([min(max(v, lo), hi) for v, lo, hi in zip(q, _LOWER, _UPPER, strict=True)])
+    # hand yaw = q1 - q7 + pi/4 (the hand is mounted at -pi/4 on the flange); of the
+    # candidates inside joint 7's limits (always one: they are a half turn apart and
+    # the range is wider), the first one nearest to q7_now
+    base = wrap_angle(q1 + _QUARTER_TURN - world_yaw_rad)
+    q7: float | None = None
+    best = 0.0
+    for turn in _HALF_TURNS:
+        q = base + turn
+        if _Q7_LOWER <= q <= _Q7_UPPER:
+            miss = abs(q - q7_now)
+            if q7 is None or miss < best:
+                q7, best = q, miss
+    assert q7 is not None
+    lo, hi = _LOWER, _UPPER_LIMIT
+    # joints 3 and 5 (0.0) and joint 7 (chosen inside its limits) need no clamping
+    return [
+        min(max(q1, lo[0]), hi[0]),
+        min(max(q2, lo[1]), hi[1]),
+        0.0,
+        min(max(q4, lo[3]), hi[3]),
+        0.0,
+        min(max(q6, lo[5]), hi[5]),
+        q7,
+    ]

@@ -71,10 +71,12 @@ from study.sim.ik import (
     FINGER_OPEN_M,
     GRASP_LINK,
     TableFrame,
-    panda_ik,
+    panda_ik_joints,
 )
 
 _ARM_JOINT_LIST = list(ARM_JOINTS)
+#: the arm's joints when an environment is set, before the first IK solution
+_START_JOINTS = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, math.pi / 4]
 #: the links drawn at the camera's ``arm_opacity``: the base (-1), links 1-7 and the hand
 #: (PyBullet's link 7, the flange, has nothing to draw)
 SEE_THROUGH_LINKS = (-1, 0, 1, 2, 3, 4, 5, 6, 8)
@@ -145,7 +147,8 @@ class Scene:
         self._object_bodies: list[int] = []
         self._objects_xy = np.zeros((0, 2))
         self.held: int | None = None
-        self._q = np.zeros(7)
+        #: the arm's joints now (rad), as `panda_ik_joints` gave them
+        self._q: list[float] = [0.0] * 7
         self._texts: dict[str, ScreenText] = {}
         self._text_items: list[int] = []
         self.mat_body = -1
@@ -305,7 +308,7 @@ class Scene:
         ]
         self._objects_xy = env.object_positions().copy()
         self._set_fingers(FINGER_OPEN_M)
-        self._q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, math.pi / 4])
+        self._q = list(_START_JOINTS)
         return self.move_gripper(env.start.x_m, env.start.y_m, env.start.yaw_rad)
 
     # -- the arm
@@ -323,15 +326,12 @@ class Scene:
         """
         p, cid, f = self._p, self.client, self.frame
         wx, wy = f.to_world(x_m, y_m)
-        q = panda_ik(wx, wy, f.gripper_height_m, f.yaw_to_world(yaw_rad), float(self._q[6]))
+        q = panda_ik_joints(wx, wy, f.gripper_height_m, f.yaw_to_world(yaw_rad), self._q[6])
         try:
-            # one call for the 7 joints (zero velocity, as resetJointState sets)
+            # one call for the 7 joints; without target velocities PyBullet sets them
+            # to zero, as resetJointState does
             p.resetJointStatesMultiDof(
-                self.robot,
-                _ARM_JOINT_LIST,
-                [[v] for v in q.tolist()],
-                [[0.0]] * 7,
-                physicsClientId=cid,
+                self.robot, _ARM_JOINT_LIST, [[v] for v in q], physicsClientId=cid
             )
             state = p.getLinkState(
                 self.robot, GRASP_LINK, computeForwardKinematics=True, physicsClientId=cid
@@ -350,7 +350,8 @@ class Scene:
         return np.array([tx, ty, yaw_rad + diff])
 
     def joint_positions(self) -> FloatArray:
-        return self._q.copy()
+        """The arm's 7 joints now (rad)."""
+        return np.array(self._q)
 
     # -- objects
 

@@ -4,6 +4,8 @@ The speed laws, the augmentation and the sampling design: `test_speed_laws`.
 """
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -272,3 +274,52 @@ def test_bad_goals_in_the_context_are_refused():
         StepContext(np.zeros((0, 2)), ENV.obstacle, ENV.start.position)
     with pytest.raises(InvalidStateError, match="goals must be finite"):
         StepContext(np.array([[np.nan, 0.1]]), ENV.obstacle, ENV.start.position)
+
+
+# --- the trial loop's fast path -----------------------------------------------------------
+
+
+def _same(a, b) -> bool:
+    """Bit for bit (and -0.0 is not 0.0), shape and all; None only equals None."""
+    if a is None or b is None:
+        return a is b
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+def test_step_trusted_gives_steps_result_bit_for_bit(name):
+    trusted = make_controller(name, policy=EXPERT, seed=4)
+    checked = make_controller(name, policy=EXPERT, seed=4)
+    cases = list(random_cases(seed=22, n=200))
+    for k, case in enumerate(cases):
+        a_h = np.zeros(3) if k % 10 == 0 else case.a_h  # no input, too
+        a = checked.step(case.pose, a_h, case.context)
+        b = trusted.step_trusted(case.pose, a_h, case.context)
+        for field in ("command", "user_command", "F_inv", "beliefs", "robot_action"):
+            assert _same(getattr(a, field), getattr(b, field)), (name, k, field)
+        assert (a.alpha, a.extras) == (b.alpha, b.extras)
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize(
+    "a_h, match",
+    [
+        ([0.1, np.inf, 0.0], "user_command must be finite"),
+        ([[0.1, 0.0, 0.0]], r"user_command must have shape \(3,\)"),
+    ],
+)
+def test_step_trusted_still_checks_the_users_command(name, a_h, match):
+    with pytest.raises(InvalidStateError, match=match):
+        make_controller(name, policy=EXPERT).step_trusted(np.array([0.1, 0.2, 0.0]), a_h, CTX)
+
+
+def test_the_default_policy_needs_no_torch():
+    # What a trial-only worker runs: NG and LB with the shipped network, evaluated by numpy.
+    code = (
+        "import sys; import ngsc.controllers as c; "
+        "ng = c.make_controller('NG'); lb = c.make_controller('LB'); "
+        "print(type(ng.policy).__module__, type(lb.policy).__module__, 'torch' in sys.modules)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.split() == ["ngsc.inference", "ngsc.inference", "False"]

@@ -5,9 +5,11 @@ from ngsc.errors import InvalidParameterError
 from ngsc.fisher import (
     FisherParams,
     FisherPlan,
+    augment_points,
     compute_fisher,
     fd_queries,
     lwr_predict,
+    lwr_smoother,
     make_spd,
 )
 from ngsc.geometry import Cylinder
@@ -120,6 +122,45 @@ def test_augmentation_changes_nothing_far_from_the_obstacle():
     a = compute_fisher(near, 0.0, obstacle, goals, field, on)
     b = compute_fisher(near, 0.0, obstacle, goals, field, off)
     assert not np.allclose(a.F_inv, b.F_inv)
+
+
+def test_lwr_smoother_is_the_weighted_least_squares_intercept():
+    rng = np.random.default_rng(6)
+    diff = rng.normal(0, 0.03, size=(5, 40, 2))
+    weights = rng.uniform(0.0, 1.0, size=(5, 40))
+    smoother = lwr_smoother(diff, weights, ridge=0.0)
+    for q in range(5):
+        design = np.column_stack([np.ones(40), diff[q]])
+        sqrt_w = np.sqrt(weights[q])[:, None]
+        # beta = pinv(sqrt(W) X) sqrt(W): its first row is the intercept's smoother row
+        expected = (np.linalg.pinv(sqrt_w * design) * sqrt_w.T)[0]
+        np.testing.assert_allclose(smoother[q], expected, atol=1e-9)
+
+
+def test_the_augmented_fit_is_the_fit_over_samples_and_points_bit_for_bit():
+    plan = FisherPlan.sample(FisherParams(), np.random.default_rng(7))
+    pole = Cylinder(0.25, 0.25, 0.025)
+    p = np.array([0.25, 0.345])  # 7 cm from the surface: some samples carry a point
+    extra = augment_points(p + plan.offsets, p, pole, plan.params)
+    assert 0 < extra.index.size < plan.offsets.shape[0]
+    diff = np.concatenate([plan.diff, plan.diff[:, extra.index]], axis=1)
+    weights = np.concatenate([plan.kernel, plan.kernel[:, extra.index] * extra.weight], axis=1)
+    expected = lwr_smoother(diff, weights, plan.params.ridge)
+    assert plan.augmented_smoother(extra.index, extra.weight).tobytes() == expected.tobytes()
+
+
+def test_compute_fishers_F_is_make_spd_of_its_symmetric_jacobian_bit_for_bit():
+    rng = np.random.default_rng(9)
+    field = WavyField(rng)
+    plan = FisherPlan.sample(FisherParams(), np.random.default_rng(3))
+    pole = Cylinder(0.25, 0.25, 0.025)
+    goals = np.array([[0.1, 0.4], [0.4, 0.4], [0.3, 0.1]])
+    for p in rng.uniform(0.1, 0.4, size=(50, 2)):
+        r = compute_fisher(p, 0.3, pole, goals, field, plan)
+        assert r.F_sym.shape == r.F.shape == r.F_inv.shape == (3, 2, 2)
+        assert np.array_equal(r.F_sym, np.swapaxes(r.F_sym, 1, 2))
+        f, f_inv = make_spd(r.F_sym, plan.params.eigen_floor_per_m)
+        assert r.F.tobytes() == f.tobytes() and r.F_inv.tobytes() == f_inv.tobytes()
 
 
 def test_fd_queries_are_a_central_stencil():

@@ -17,6 +17,7 @@ from ngsc.geometry import (
     sample_environment,
     signed_distance,
     signed_distance_gradient,
+    signed_distance_xy,
 )
 
 
@@ -150,3 +151,13 @@ def test_clip_xy_agrees_with_clip() -> None:
     rng = np.random.default_rng(0)
     for x, y in rng.uniform(-0.3, 0.8, size=(200, 2)):
         assert ws.clip_xy(float(x), float(y)) == tuple(ws.clip([x, y]).tolist())
+
+
+def test_signed_distance_xy_is_signed_distance_bit_for_bit() -> None:
+    rng = np.random.default_rng(8)
+    pole = Cylinder(0.25, 0.25, 0.025)
+    points = np.vstack([rng.uniform(-0.2, 0.7, (5000, 2)), [[0.25, 0.25], [0.275, 0.25]]])
+    for x, y in points.tolist():
+        fast = signed_distance_xy(x, y, pole)
+        assert type(fast) is float
+        assert fast.hex() == float(signed_distance(np.array([x, y]), pole)).hex()

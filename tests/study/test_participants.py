@@ -38,7 +38,7 @@ from study.errors import ParticipantConfigError
 from study.participants.behaviour import SimulatedParticipant
 from study.participants.script import ParticipantScript
 from study.participants.traits import ParticipantTraits, PopulationSpec, TraitDistribution
-from study.participants.view import ParticipantView, SimulatedInput
+from study.participants.view import ObservationViews, ParticipantView, SimulatedInput
 from tests.study.conftest import PAPER_PROTOCOL, REPO
 
 JOYSTICK: JoystickMapping = load_protocol(PAPER_PROTOCOL).protocol.joystick
@@ -305,6 +305,54 @@ def test_view_carries_nothing_of_the_robot() -> None:
             "study.record.recorder",
         }
     ), imported
+
+
+def test_a_trials_views_check_every_step_and_share_only_what_stays_the_same() -> None:
+    env = ngsc.STUDY_ENVIRONMENTS["E2"]
+    objects = env.object_positions().copy()
+
+    def observation(t: float, objects: np.ndarray, **changes: object) -> Observation:
+        values: dict[str, object] = {
+            "t_s": t,
+            "gripper": np.array([0.2, 0.1, 0.3]),
+            "objects": objects,
+            "target_index": env.target_index,
+            "held": None,
+            "obstacle": env.obstacle,
+            "place": env.place,
+        }
+        return Observation(**{**values, **changes})  # type: ignore[arg-type]
+
+    views = ObservationViews(JOYSTICK)
+    first = views(observation(0.0, objects))
+    objects[0] = (0.3, 0.3)  # the caller's array changes; the view keeps what it saw
+    second = views(observation(1 / 30, objects, held=1))
+    assert first.object_positions_m[0].tolist() != [0.3, 0.3]
+    # The same view a single full check gives, read-only, sharing the trial's fixed parts.
+    alone = ParticipantView.from_observation(observation(1 / 30, objects, held=1), JOYSTICK)
+    for f in dataclasses.fields(ParticipantView):
+        a, b = getattr(second, f.name), getattr(alone, f.name)
+        assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b, f.name
+    assert second.obstacle_center_m is first.obstacle_center_m
+    assert not second.object_positions_m.flags.writeable
+    assert not second.place_m.flags.writeable
+    # What changes every step is checked every step.
+    bad = objects.copy()
+    bad[1, 0] = math.nan
+    with pytest.raises(ParticipantConfigError, match="object_positions_m must be finite"):
+        views(observation(2 / 30, bad))
+    with pytest.raises(ParticipantConfigError, match="object_positions_m must have shape"):
+        views(observation(2 / 30, objects[:, :1]))
+    with pytest.raises(ParticipantConfigError, match="target_index must be in"):
+        views(observation(2 / 30, objects, target_index=len(objects)))
+    with pytest.raises(ParticipantConfigError, match="grasped_index must be None or in"):
+        views(observation(2 / 30, objects, held=-1))
+    with pytest.raises(ParticipantConfigError, match="time_s must be finite"):
+        views(observation(math.inf, objects))
+    # Another pole is checked and shown.
+    moved = make_obstacle(0.1, 0.4)
+    third = views(observation(3 / 30, objects, obstacle=moved))
+    assert third.obstacle_center_m.tolist() == [0.1, 0.4]
 
 
 def test_same_seed_same_trial_other_seed_other_trial() -> None:

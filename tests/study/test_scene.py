@@ -212,3 +212,19 @@ def test_moving_the_robot_away_and_back_leaves_the_arm_where_it_was(scene: Scene
     scene.move_gripper(0.3, 0.3, 0.0)
     assert scene.gripper_points_world() == pytest.approx(before)
     assert scene.reached_height_m == pytest.approx(DEFAULT_FRAME.gripper_height_m, abs=1e-3)
+
+
+def test_a_move_leaves_the_arm_at_the_ik_joints_at_rest(scene: Scene) -> None:
+    from study.sim.ik import ARM_JOINTS, panda_ik, panda_ik_joints
+
+    scene.set_environment(STUDY_ENVIRONMENTS["E2"])
+    q7 = float(scene.joint_positions()[6])
+    wx, wy = DEFAULT_FRAME.to_world(0.3, 0.2)
+    world_yaw = DEFAULT_FRAME.yaw_to_world(0.7)
+    expected = panda_ik_joints(wx, wy, DEFAULT_FRAME.gripper_height_m, world_yaw, q7)
+    assert panda_ik(wx, wy, DEFAULT_FRAME.gripper_height_m, world_yaw, q7).tolist() == expected
+    scene.move_gripper(0.3, 0.2, 0.7)
+    assert scene.joint_positions().tolist() == expected
+    states = scene._p.getJointStates(scene.robot, ARM_JOINTS, physicsClientId=scene.client)
+    assert [s[0] for s in states] == pytest.approx(expected, abs=1e-12)
+    assert [s[1] for s in states] == [0.0] * 7  # reset at rest, as resetJointState leaves it

@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 import sqlite3
 
+import numpy as np
 import pytest
 import sqlalchemy
 from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
+import ngsc
 from study.errors import SchemaVersionError, StorageError
 from study.record import database, schema
 from study.record.recorder import TrialOutcome, TrialRecorder
@@ -243,6 +245,72 @@ def test_bad_samples_are_refused_when_recorded(study_db, field, value, match) ->
     assert rec.samples == []
     with pytest.raises(ValueError, match="event kind"):
         rec.event("explode")
+
+
+def _output(**changes) -> ngsc.ControlOutput:
+    values = dict(
+        command=np.array([0.04, 0.01, -0.0]),
+        user_command=np.array([0.05, 0.0, 0.1]),
+        F_inv=np.array([[0.8, 0.1], [0.1, 0.9]]),
+        alpha=0.25,
+        beliefs=np.array([0.7, 0.3]),
+        robot_action=np.array([1.0, 0.0, 0.0, 1.0]),
+        extras={"attenuation": 0.5},
+    )
+    return ngsc.ControlOutput(**{**values, **changes})
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {},
+        {"robot_action": None, "extras": {}},
+        {"F_inv": [[0.8, 0.1], [0.1, 0.9]], "beliefs": (1.0,)},  # not arrays: the checked path
+        {"extras": {"attenuation": float("nan"), "gain": 2}},
+    ],
+)
+def test_record_control_buffers_the_row_sample_buffers(changes) -> None:
+    out = _output(**changes)
+    pose = np.array([0.1, 0.2, 0.3])
+    via_sample, via_control = TrialRecorder(None, 3), TrialRecorder(None, 3)
+    common = dict(t_s=0.5, phase="place", grasped=True, obstacle_distance_m=0.12)
+    via_sample.sample(
+        pose=pose,
+        user=out.user_command,
+        command=out.command,
+        robot_action=out.robot_action,
+        alpha=out.alpha,
+        f_inv=out.F_inv,
+        beliefs=out.beliefs,
+        loop_period_s=1 / 30,
+        extras=out.extras,
+        **common,
+    )
+    via_control.record_control(pose=pose, output=out, loop_period_s=1 / 30, **common)
+    assert repr(via_control.samples) == repr(via_sample.samples)
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"beliefs": np.array([0.5, float("nan")])}, "beliefs must be finite"),
+        ({"robot_action": np.zeros(3)}, "robot_action needs 4 values"),
+        ({"alpha": float("inf")}, "alpha must be finite"),
+    ],
+)
+def test_record_control_refuses_what_sample_refuses(changes, match) -> None:
+    rec = TrialRecorder(None, 3)
+    with pytest.raises(ValueError, match=match):
+        rec.record_control(
+            t_s=0.0,
+            phase="pick",
+            pose=np.zeros(3),
+            output=_output(**changes),
+            grasped=False,
+            obstacle_distance_m=0.1,
+            loop_period_s=None,
+        )
+    assert rec.samples == []
 
 
 def test_the_generic_sqlalchemy_path_writes_the_same_rows(study_db, monkeypatch) -> None:

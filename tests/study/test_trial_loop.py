@@ -158,6 +158,59 @@ def test_release_elsewhere_drops_the_object_and_the_trial_goes_on(scene: Scene) 
     assert math.dist((releases[0]["x_m"], releases[0]["y_m"]), env.target.center) < 0.02
 
 
+def test_the_goals_and_the_phase_start_follow_every_grasp_and_release(scene: Scene) -> None:
+    # The loop builds the controller's context once per phase; each step's beliefs must
+    # still be those of the objects where they stand now (the target dropped elsewhere
+    # too) and of the phase's start. MaxEnt beliefs depend on both.
+    env = ngsc.STUDY_ENVIRONMENTS["E1"]
+    params = ngsc.ControllerParams(beliefs=ngsc.BeliefParams(method="maxent"))
+    seeker = GoalSeeker()
+    since_drop = {"steps": -1}
+
+    def script(obs: Observation) -> DeviceAction:
+        if obs.held == obs.target_index and since_drop["steps"] < 0:
+            since_drop["steps"] = 0
+            return DeviceAction(grasp=True)  # release right after the grasp, far from green
+        if 0 <= since_drop["steps"] < 20:  # then back off a little before going back
+            since_drop["steps"] += 1
+            return DeviceAction(np.array([0.0, -0.05, 0.0]))
+        return seeker(obs)
+
+    reached = scene.set_environment(env)  # the pose the trial starts from, as the loop reaches it
+    rec = MemoryRecorder()
+    run_trial(
+        scene,
+        ScriptedDevice(script),
+        ngsc.make_controller("DC", params),
+        env,
+        rec,
+        LoopConfig(rate_hz=30.0, rules=TaskRules(timeout_s=60.0), realtime=False),
+    )
+    rows = rec.rows()
+    events = [(e["kind"], e["t_s"], json.loads(e["detail"] or "{}")) for e in rec.events]
+    triggers = [(t, d) for kind, t, d in events if kind in ("grasp", "release")]
+    assert [k for k, _, _ in events if k in ("grasp", "release")] == [
+        "grasp", "release", "grasp", "release"
+    ]  # fmt: skip
+    objects = env.object_positions()
+    start = pose = reached[:2]  # each step's controller sees the pose the previous one reached
+    checked = 0
+    for k, r in enumerate(rows):
+        done = [(t, d) for t, d in triggers if t < r["t_s"]]
+        if done:
+            t_last, last = done[-1]
+            at = next(q for q in rows if q["t_s"] == t_last)
+            start = np.array([at["x_m"], at["y_m"]])
+            if "success" in last:  # a release: the object stands where it was put down
+                objects[last["object"]] = start
+        goals = env.place.center[None, :] if r["grasped"] else objects
+        expected = ngsc.beliefs.maxent_beliefs(pose, start, goals, params.beliefs)
+        assert json.loads(r["beliefs"]) == pytest.approx(expected.tolist(), abs=1e-12), k
+        pose = np.array([r["x_m"], r["y_m"]])
+        checked += not r["grasped"] and bool(done)
+    assert checked > 10  # steps of the pick phase after the drop were checked
+
+
 def test_wrong_object_grasp_is_recorded(scene: Scene) -> None:
     env = ngsc.STUDY_ENVIRONMENTS["E1"]
     other = 1 - env.target_index
