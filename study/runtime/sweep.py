@@ -683,7 +683,10 @@ def dask_client(scheduler: str | None, workers: int, echo: Callable[[str], None]
             n_workers=workers,
             threads_per_worker=1,
             processes=True,
-            dashboard_address=None,
+            # loopback only; the scheduler's HTTP server on a free port, not a fixed 8787
+            # that another local cluster may hold
+            host="127.0.0.1",
+            dashboard_address="127.0.0.1:0",
             silence_logs=logging.ERROR,
         )
     except Exception as e:

@@ -393,3 +393,51 @@ def test_real_scheduler_two_workers_one_killed(tmp_path: Path, real_sweep: Path)
             assert sample_hash(db) == sample_hash(real_sweep / cohort.rel_dir / "study.db")
     finally:
         _stop(procs)
+
+
+def test_a_sweep_killed_mid_write_resumes_with_every_trial_once(tmp_path: Path) -> None:
+    """SIGKILL of the sweep's process after an attempt was marked running, before its write."""
+    sweep_file = write(tmp_path)
+    out = tmp_path / "out"
+    script = Path(__file__).with_name("sweep_killed.py")
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(sweep_file), str(out), "30"],
+        cwd=ROOT,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        assert proc.wait(timeout=300) == -signal.SIGKILL
+    finally:  # its cluster's worker processes are orphans now
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    dbs = [out / co.rel_dir / "study.db" for _, co in sw.load_sweep(sweep_file).cohorts]
+    left = {}
+    for db in dbs:  # the 30th write: the attempt it was to write stays running
+        with sqlite3.connect(db) as conn:
+            rows = conn.execute("SELECT pid FROM trials WHERE status = 'running'").fetchall()
+        if rows:
+            left[db] = rows
+    assert list(left.values()) == [[(proc.pid,)]]
+    (hit,) = left
+    plan = sw.load_sweep(sweep_file)
+    result = sw.run_sweep(plan, out, workers=2, runner_factory=dryrun_faults.scripted)
+    assert result.resumed and result.complete and not result.errors
+    for db in dbs:
+        n, distinct = completed_once(db)
+        assert n == distinct == scheduled(db) == 80
+        with sqlite3.connect(db) as conn:
+            running = conn.execute("SELECT COUNT(*) FROM trials WHERE status = 'running'")
+            assert running.fetchone() == (0,)
+    for db in dbs:
+        with sqlite3.connect(db) as conn:
+            reasons = conn.execute("SELECT reason FROM trials WHERE status = 'aborted'").fetchall()
+        assert len(reasons) == (1 if db == hit else 0)
+    with sqlite3.connect(hit) as conn:
+        (reason,) = conn.execute("SELECT reason FROM trials WHERE status = 'aborted'").fetchone()
+    assert "process died" in reason
+    from study.record.verify import verify_database
+
+    for db in dbs:
+        assert verify_database(str(db)).ok
