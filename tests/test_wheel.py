@@ -253,6 +253,13 @@ def test_wheel_installs_into_a_fresh_venv_and_runs_the_study(tmp_path: Path) -> 
     with sqlite3.connect(db) as con:
         completed = con.execute("SELECT count(*) FROM trials WHERE status = 'completed'").fetchone()
         samples = con.execute("SELECT count(*) FROM samples").fetchone()
+        # NG and LB ran the shipped network from the wheel (numpy weights), not the fallback
+        policies = con.execute(
+            "SELECT DISTINCT substr(e.detail, 1, instr(e.detail, ';') - 1) FROM events e"
+            " JOIN trials t ON t.id = e.trial_id"
+            " WHERE t.method IN ('NG', 'LB') AND e.detail LIKE 'robot policy:%'"
+        ).fetchall()
     con.close()
+    assert policies == [("robot policy: network",)], f"{policies}\n{_explain(dry_run)}"
     assert completed[0] == 80, f"{completed[0]} completed trials\n{_explain(dry_run)}"
     assert samples[0] > 0, f"no samples\n{_explain(dry_run)}"
