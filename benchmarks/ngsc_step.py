@@ -22,9 +22,10 @@ import time
 
 import numpy as np
 
-from ngsc.controllers import StepContext, make_controller
+from ngsc.controllers import StepContext
 from ngsc.geometry import SamplerParams, sample_environment, signed_distance
 from ngsc.policy import AnalyticExpert
+from ngsc.registry import make_controller
 
 
 def make_cases(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, StepContext]]:

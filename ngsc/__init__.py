@@ -10,7 +10,6 @@ The task's rules (`ngsc.task`) live here too, so that the autonomous rollouts
 
 from ngsc.beliefs import BeliefParams, check_beliefs, confidence, predict_beliefs
 from ngsc.controllers import (
-    CONTROLLERS,
     AvoidanceParams,
     BlendingParams,
     ControllerParams,
@@ -18,7 +17,6 @@ from ngsc.controllers import (
     NaturalGradientParams,
     StepContext,
     arbitration,
-    make_controller,
 )
 from ngsc.errors import (
     DependencyNotInstalled,
@@ -46,13 +44,13 @@ from ngsc.geometry import (
     wrap_angle,
 )
 from ngsc.policy import AnalyticExpert, ExpertParams, RobotPolicy, make_states
+from ngsc.registry import ControllerPlugin, make_controller, method_names, method_registry
 from ngsc.task import TaskRules
 from ngsc.types import FloatArray
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "CONTROLLERS",
     "STUDY_ENVIRONMENTS",
     "TABLE_WORKSPACE",
     "AnalyticExpert",
@@ -61,6 +59,7 @@ __all__ = [
     "BlendingParams",
     "ControlOutput",
     "ControllerParams",
+    "ControllerPlugin",
     "Cylinder",
     "DependencyNotInstalled",
     "Environment",
@@ -88,6 +87,8 @@ __all__ = [
     "confidence",
     "make_controller",
     "make_states",
+    "method_names",
+    "method_registry",
     "predict_beliefs",
     "sample_environment",
     "signed_distance",

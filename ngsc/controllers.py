@@ -3,7 +3,8 @@
 A controller turns the user's command ``a_h = [vx, vy, omega]`` (m/s, m/s,
 rad/s) at gripper pose ``[x, y, phi]`` into the executed command ``u`` of the
 same form, and reports its internals (``F_inv``, ``alpha``, beliefs, the
-robot action) for logging. Build one by name with `make_controller`.
+robot action) for logging. Build one by name with `ngsc.registry.make_controller`,
+which also knows the methods that installed plugins register.
 
 NG and LB consult the robot policy: the learned network shipped with the
 package by default (`default_policy`), or any `ngsc.policy.RobotPolicy`
@@ -19,14 +20,15 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from ngsc.beliefs import BeliefParams, check_beliefs, confidence, predict_beliefs
-from ngsc.errors import InvalidParameterError, InvalidStateError, UnknownControllerError
+from ngsc.errors import InvalidParameterError, InvalidStateError
 from ngsc.fisher import FisherParams, FisherPlan, compute_fisher
 from ngsc.geometry import Cylinder, wrap_angle
 from ngsc.policy import STATE_DIM, AnalyticExpert, RobotPolicy
@@ -165,6 +167,19 @@ class ControllerParams:
     beliefs: BeliefParams = BeliefParams()
     blending: BlendingParams = BlendingParams()
     avoidance: AvoidanceParams = AvoidanceParams()
+    #: a plugin method's validated parameters by its code (`ngsc.registry`); the protocol
+    #: fills in every plugin method it schedules
+    plugins: Mapping[str, Any] = field(default_factory=dict)
+
+    def plugin(self, name: str) -> Any:
+        """The parameters of plugin method ``name``: `InvalidParameterError` if none were given."""
+        try:
+            return self.plugins[name]
+        except KeyError:
+            raise InvalidParameterError(
+                f"no parameters for method {name!r} in ControllerParams.plugins"
+                f" (given: {', '.join(sorted(self.plugins)) or 'none'})"
+            ) from None
 
 
 @dataclass(frozen=True)
@@ -475,24 +490,3 @@ class ObstacleAvoidance(Controller):
         u[:2] = f_inv @ a_xy
         u[2] = a_h[2]
         return ControlOutput(u, a_h, f_inv, 0.0, beliefs, extras={"attenuation": w})
-
-
-CONTROLLERS: dict[str, type[Controller]] = {
-    cls.name: cls for cls in (DirectControl, NaturalGradient, LinearBlending, ObstacleAvoidance)
-}
-
-
-def make_controller(
-    name: str,
-    params: ControllerParams = ControllerParams(),
-    policy: RobotPolicy | None = None,
-    seed: int = 0,
-) -> Controller:
-    """The controller called ``name`` (one of DC, NG, LB, OA)."""
-    try:
-        cls = CONTROLLERS[name]
-    except KeyError:
-        raise UnknownControllerError(
-            f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}"
-        ) from None
-    return cls(params, policy, seed)

@@ -232,6 +232,14 @@ def test_wheel_installs_into_a_fresh_venv_and_runs_the_study(tmp_path: Path) -> 
     assert "ngsc_2020" in schedule.stdout + schedule.stderr, _explain(schedule)
     assert (work / "schedule.csv").is_file(), _explain(schedule)
 
+    # the built-in methods come from the wheel's own entry points
+    methods = _run([study, "methods"], cwd=work, env=env)
+    assert methods.returncode == 0, _explain(methods)
+    origins = [
+        line.split("; from ")[-1] for line in methods.stdout.splitlines() if "; from " in line
+    ]
+    assert origins == ["ngsc-study 0.1.0"] * 4, _explain(methods)
+
     dry_run = _run(
         [
             study,

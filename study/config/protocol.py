@@ -93,6 +93,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeAlias
 
 from pydantic import (
+    ConfigDict,
     Field,
     GetCoreSchemaHandler,
     GetJsonSchemaHandler,
@@ -275,9 +276,13 @@ class Design(StrictModel):
     @_field_validator("methods")
     @classmethod
     def _known_methods(cls, methods: list[str]) -> list[str]:
+        # the built-in methods and every installed plugin's (`ngsc.registry`)
+        known = ngsc.method_registry()
         for m in methods:
-            if m not in ngsc.CONTROLLERS:
-                raise ValueError(f"unknown method {m!r}; choose from {', '.join(ngsc.CONTROLLERS)}")
+            try:
+                known.get(m)
+            except ngsc.UnknownControllerError as e:
+                raise ValueError(str(e)) from None
         return _unique(methods, "method")
 
     @_field_validator("environments")
@@ -466,8 +471,66 @@ else:
     AvoidanceParamsSpec = _params_model(ngsc.AvoidanceParams)
 
 
+def _plugin_tables(values: Any) -> Any:
+    """``[controllers]`` with each plugin method's table validated by the plugin's own model.
+
+    A key that is neither a built-in field nor the table of an installed
+    plugin is refused, naming the tables there are; a plugin's table is
+    replaced by its validated values (defaults filled in), so the hash covers
+    what the controller will run with.
+    """
+    if not isinstance(values, Mapping):
+        return values
+    builtin = set(Controllers.model_fields)
+    tables = ngsc.method_registry().by_table()
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if key in builtin:
+            out[key] = value
+            continue
+        plugin = tables.get(key)
+        if plugin is None:
+            choices = sorted(builtin | set(tables))
+            raise ValueError(
+                f"unknown table [controllers.{_key(str(key))}]: neither a built-in table nor an"
+                f" installed method's; known: {', '.join(choices)}"
+            )
+        model = plugin.plugin.params
+        assert model is not None  # by_table lists plugins with parameters only
+        whose = f"(method {plugin.name}, from {plugin.origin})"
+        if not isinstance(value, Mapping):
+            raise ValueError(f"[controllers.{key}] must be a table {whose}")
+        unknown = sorted(set(value) - set(model.model_fields))
+        if unknown:
+            raise ValueError(
+                f"[controllers.{key}]: unknown key {', '.join(map(_key, map(str, unknown)))};"
+                f" known: {', '.join(model.model_fields)} {whose}"
+            )
+        try:
+            validated = model.model_validate(dict(value))
+        except ValidationError as e:
+            first = e.errors()[0]
+            where = ".".join(str(part) for part in first["loc"])
+            more = f"; {e.error_count() - 1} more" if e.error_count() > 1 else ""
+            raise ValueError(
+                f"[controllers.{key}] {where}: {first['msg']} {whose}{more}".replace("] :", "]:")
+            ) from None
+        except Exception as e:  # a plugin's own validator may raise anything
+            raise ValueError(f"[controllers.{key}]: {' '.join(str(e).split())} {whose}") from None
+        out[key] = validated.model_dump(mode="json")
+    return out
+
+
 class Controllers(StrictModel):
-    """The controllers' parameters; a missing table takes `ngsc`'s defaults (hashed too)."""
+    """The controllers' parameters; a missing table takes `ngsc`'s defaults (hashed too).
+
+    Beside the built-in tables, ``[controllers.<table>]`` holds the
+    parameters of an installed plugin method (`ngsc.registry`), validated by
+    the plugin's own model; a scheduled plugin method's missing table takes
+    that model's defaults, hashed too.
+    """
+
+    model_config = ConfigDict(extra="allow", strict=True, frozen=True)
 
     #: "network": the trained policy shipped with ngsc (the paper's setup);
     #: "analytic": `ngsc.AnalyticExpert`
@@ -478,14 +541,30 @@ class Controllers(StrictModel):
     blending: BlendingParamsSpec = BlendingParamsSpec()
     avoidance: AvoidanceParamsSpec = AvoidanceParamsSpec()
 
+    @model_validator(mode="before")
+    @classmethod
+    def _validate_plugin_tables(cls, values: Any) -> Any:
+        return _plugin_tables(values)
+
+    def plugin_tables(self) -> dict[str, dict[str, Any]]:
+        """The plugin methods' tables (validated values), by table name."""
+        return dict(self.__pydantic_extra__ or {})
+
     def params(self) -> ngsc.ControllerParams:
         """The `ngsc.ControllerParams` these values describe."""
+        tables = ngsc.method_registry().by_table()
+        plugins: dict[str, Any] = {}
+        for table, values in self.plugin_tables().items():
+            plugin = tables[table]
+            assert plugin.plugin.params is not None
+            plugins[plugin.name] = plugin.plugin.params.model_validate(values)
         return ngsc.ControllerParams(
             fisher=ngsc.FisherParams(**self.fisher.model_dump()),
             natural_gradient=ngsc.NaturalGradientParams(**self.natural_gradient.model_dump()),
             beliefs=ngsc.BeliefParams(**self.beliefs.model_dump()),
             blending=ngsc.BlendingParams(**self.blending.model_dump()),
             avoidance=ngsc.AvoidanceParams(**self.avoidance.model_dump()),
+            plugins=plugins,
         )
 
 
@@ -520,8 +599,38 @@ class Simulation(StrictModel):
             raise ValueError(str(e)) from None
 
 
+def _scheduled_plugin_tables(values: Any) -> Any:
+    """The raw protocol with an empty table for each scheduled plugin method that has none.
+
+    The table then takes the plugin's defaults, which the hash covers, as a
+    missing built-in table takes `ngsc`'s.
+    """
+    if not isinstance(values, Mapping):
+        return values
+    design, controllers = values.get("design"), values.get("controllers")
+    if not isinstance(design, Mapping) or not isinstance(controllers, Mapping):
+        return values
+    methods = design.get("methods")
+    if not isinstance(methods, list):
+        return values
+    plugins = ngsc.method_registry().plugins
+    missing: dict[str, dict[str, Any]] = {}
+    for method in methods:
+        plugin = plugins.get(method) if isinstance(method, str) else None
+        if plugin is not None and plugin.table is not None and plugin.table not in controllers:
+            missing[plugin.table] = {}
+    if not missing:
+        return values
+    return {**values, "controllers": {**controllers, **missing}}
+
+
 class Protocol(StrictModel):
     """A whole protocol file."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_plugin_tables(cls, values: Any) -> Any:
+        return _scheduled_plugin_tables(values)
 
     name: Annotated[str, Field(pattern=_NAME)]
     version: Annotated[str, Field(pattern=r"^\d{1,6}\.\d{1,6}(\.\d{1,6})?$")]
@@ -638,7 +747,7 @@ def _cross_field_problems(p: Protocol) -> list[tuple[str, str]]:
                 (f"labels.{_key(method)}", f"label {label!r} is also the label of {seen[label]}")
             )
         seen[label] = method
-        for code in ngsc.CONTROLLERS:
+        for code in ngsc.method_names():
             if re.search(rf"\b{code}\b", label, flags=re.IGNORECASE):
                 problems.append(
                     (f"labels.{_key(method)}", f"label {label!r} reveals a method name ({code})")

@@ -273,7 +273,7 @@ class ScheduleDesign:
     """What the schedule depends on; `ScheduleDesign.from_protocol` takes it from a protocol.
 
     Methods are plain names here, so the square machinery can be checked with
-    any number of them (ngsc has four).
+    any number of them, installed or not (`ngsc.registry`).
     """
 
     methods: tuple[str, ...]

@@ -263,7 +263,13 @@ class TrialRecorder:
         uvx, uvy, uwz = user
         cvx, cvy, cwz = command
         robot = [None] * 4 if robot_action is None else robot_action
-        fxx, fxy, _fyx, fyy = f_inv
+        fxx, fxy, fyx, fyy = f_inv
+        if abs(fxy - fyx) > 1e-9 * (abs(fxy) + abs(fyx)) + 1e-12:
+            # the table keeps xx, xy and yy: an asymmetric map would be stored altered
+            raise ValueError(
+                f"f_inv must be symmetric (the samples store xx, xy and yy), got xy {fxy!r}"
+                f" and yx {fyx!r}"
+            )
         # One row in the declared column order (`study.record.schema.SAMPLE_COLUMNS`):
         # the write path hands it to the driver as it is.
         self.samples.append(

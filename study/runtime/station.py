@@ -44,8 +44,8 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from ngsc.controllers import make_controller
 from ngsc.geometry import Environment
+from ngsc.registry import make_controller
 from ngsc.types import FloatArray
 from study.config.protocol import ProtocolFile
 from study.devices.base import DeviceAction, InputDevice, Observation

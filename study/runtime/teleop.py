@@ -47,8 +47,8 @@ from typing import Any, Literal
 from threadpoolctl import threadpool_limits
 
 import ngsc
-from ngsc.controllers import make_controller
 from ngsc.policy import AnalyticExpert, RobotPolicy
+from ngsc.registry import make_controller
 from study.devices.base import InputDevice
 from study.devices.joystick import PygameJoystick
 from study.devices.keyboard import KeyboardDevice

@@ -153,7 +153,7 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 from numpy.typing import NDArray
 
-from ngsc.controllers import CONTROLLERS, Controller, ControllerParams, StepContext, make_controller
+from ngsc.controllers import Controller, ControllerParams, StepContext
 from ngsc.errors import (
     InvalidEnvironmentError,
     InvalidParameterError,
@@ -162,6 +162,7 @@ from ngsc.errors import (
 )
 from ngsc.geometry import STUDY_ENVIRONMENTS, Environment, signed_distance
 from ngsc.policy import AnalyticExpert, RobotPolicy, make_states
+from ngsc.registry import make_controller, method_registry
 from ngsc.task import Phase, TaskRules, clip_to_workspace, grasp_attempt, release_attempt, timed_out
 from ngsc.types import FloatArray
 from study.sim.camera import Camera
@@ -327,10 +328,9 @@ class PickPlaceEnv(gymnasium.Env[ObsArray, ActArray]):
         render_width_px: int = 640,
         render_height_px: int = 400,
     ) -> None:
-        if not isinstance(method, str) or method not in CONTROLLERS:
-            raise UnknownControllerError(
-                f"unknown controller {method!r}; choose one of {', '.join(CONTROLLERS)}"
-            )
+        if not isinstance(method, str):
+            raise UnknownControllerError(f"the method must be a method's code, got {method!r}")
+        method_registry().get(method)  # UnknownControllerError naming the installed methods
         if backend not in BACKENDS:
             raise InvalidParameterError(
                 f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}"

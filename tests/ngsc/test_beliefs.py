@@ -9,9 +9,10 @@ from ngsc.beliefs import (
     maxent_beliefs,
     predict_beliefs,
 )
-from ngsc.controllers import StepContext, make_controller
+from ngsc.controllers import StepContext
 from ngsc.errors import InvalidParameterError
 from ngsc.geometry import STUDY_ENVIRONMENTS
+from ngsc.registry import make_controller
 
 GOALS = np.array([[0.1, 0.4], [0.4, 0.4]])
 

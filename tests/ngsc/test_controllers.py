@@ -12,13 +12,11 @@ import pytest
 
 from ngsc.beliefs import confidence
 from ngsc.controllers import (
-    CONTROLLERS,
     AvoidanceParams,
     BlendingParams,
     ControllerParams,
     StepContext,
     arbitration,
-    make_controller,
     speed_law,
 )
 from ngsc.errors import InvalidBeliefsError, InvalidStateError, UnknownControllerError
@@ -29,6 +27,7 @@ from ngsc.geometry import (
     signed_distance,
 )
 from ngsc.policy import AnalyticExpert
+from ngsc.registry import BUILTIN_METHODS, make_controller
 
 from .cases import N_CASES, ConstantField, random_cases, random_environment
 
@@ -203,7 +202,7 @@ def test_oa_never_moves_closer_to_the_obstacle_than_the_user_would():
 # --- every controller -----------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize("name", sorted(BUILTIN_METHODS))
 def test_invariants_of_every_controller(name):
     """Finite output, deterministic for a fixed seed, never faster than the user."""
     a = make_controller(name, policy=EXPERT, seed=3)
@@ -219,7 +218,7 @@ def test_invariants_of_every_controller(name):
         np.testing.assert_allclose(out_a.beliefs.sum(), 1.0)
 
 
-@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize("name", sorted(BUILTIN_METHODS))
 def test_no_user_input_means_no_motion(name):
     ctl = make_controller(name, policy=EXPERT)
     for case in random_cases(seed=21, n=100):
@@ -233,7 +232,7 @@ ENV = STUDY_ENVIRONMENTS["E1"]
 CTX = StepContext(ENV.object_positions(), ENV.obstacle, ENV.start.position)
 
 
-@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize("name", sorted(BUILTIN_METHODS))
 @pytest.mark.parametrize(
     "pose, a_h, match",
     [
@@ -264,7 +263,7 @@ def test_bad_beliefs_are_refused(beliefs, match):
 
 def test_unknown_controller_name_lists_the_known_ones():
     with pytest.raises(
-        UnknownControllerError, match=r"unknown controller 'XX'; choose one of DC, NG, LB, OA"
+        UnknownControllerError, match=r"unknown method 'XX'; choose from DC, NG, LB, OA"
     ):
         make_controller("XX")
 
@@ -287,7 +286,7 @@ def _same(a, b) -> bool:
     return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
 
 
-@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize("name", sorted(BUILTIN_METHODS))
 def test_step_trusted_gives_steps_result_bit_for_bit(name):
     trusted = make_controller(name, policy=EXPERT, seed=4)
     checked = make_controller(name, policy=EXPERT, seed=4)
@@ -301,7 +300,7 @@ def test_step_trusted_gives_steps_result_bit_for_bit(name):
         assert (a.alpha, a.extras) == (b.alpha, b.extras)
 
 
-@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize("name", sorted(BUILTIN_METHODS))
 @pytest.mark.parametrize(
     "a_h, match",
     [
@@ -317,7 +316,7 @@ def test_step_trusted_still_checks_the_users_command(name, a_h, match):
 def test_the_default_policy_needs_no_torch():
     # What a trial-only worker runs: NG and LB with the shipped network, evaluated by numpy.
     code = (
-        "import sys; import ngsc.controllers as c; "
+        "import sys; import ngsc.registry as c; "
         "ng = c.make_controller('NG'); lb = c.make_controller('LB'); "
         "print(type(ng.policy).__module__, type(lb.policy).__module__, 'torch' in sys.modules)"
     )

@@ -14,7 +14,6 @@ from ngsc.controllers import (
     ControllerParams,
     NaturalGradientParams,
     StepContext,
-    make_controller,
     speed_law,
 )
 from ngsc.errors import InvalidParameterError
@@ -22,6 +21,7 @@ from ngsc.fisher import FisherParams, FisherPlan, augment_points, compute_fisher
 from ngsc.geometry import TABLE_WORKSPACE, Cylinder, signed_distance, signed_distance_gradient
 from ngsc.network import load_default_policy
 from ngsc.policy import AnalyticExpert
+from ngsc.registry import make_controller
 
 from .cases import N_CASES, ConstantField, random_cases, random_environment
 

@@ -475,7 +475,7 @@ def test_turns_the_gripper_toward_the_approach_direction() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", list(ngsc.CONTROLLERS))
+@pytest.mark.parametrize("method", ngsc.method_names())
 def test_completes_trials_under_every_method(method: str) -> None:
     traits = PopulationSpec().sample_many(3, np.random.default_rng(31))
     done = 0

@@ -119,7 +119,7 @@ def test_practice_is_first_and_follows_the_first_set_order(paper) -> None:
     ],
 )
 def test_odd_and_small_designs_balance(methods, environments, n) -> None:
-    # ngsc has four controllers, so odd method counts use plain names here.
+    # plain names: the square machinery alone (tests/study/test_plugins.py: real methods).
     schedule = build_schedule(_design(methods, environments, n))
     assert schedule.balance.balanced
     _check_counts(schedule, methods, environments, n)
