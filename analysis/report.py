@@ -270,9 +270,12 @@ def analyze(
     ``safety_cells.csv`` and its tests (``safety_cochran.csv``,
     ``safety_friedman.csv``, ``safety_anova.csv``, ``safety_posthoc.csv``,
     when anything entered), ``trial_metrics.csv``, ``cell_means.csv``, the four
-    ``boxplot_*.png``, ``trajectories_<env>.png`` per environment, optional
-    ``by_set/`` and ``by_environment/`` breakdowns, and ``report.md`` linking
-    exactly these files (``figures=False`` skips the PNGs). ``exclude_not_run``
+    ``boxplot_*`` with the significance brackets of their Holm tests and
+    ``trajectories_<env>`` per environment (each as ``.png`` at 300 dpi,
+    ``.pdf`` and ``.svg``; boxplots one column wide, trajectories two:
+    `analysis.figures`), optional ``by_set/`` and ``by_environment/``
+    breakdowns, and ``report.md`` linking exactly these files
+    (``figures=False`` skips the figures). ``exclude_not_run``
     leaves out the participants with no completed trial yet (a pilot, a study
     in progress), each listed as an exclusion with that reason. ``slow_trials``
     keeps (default) or leaves out of the metrics the trials whose loop ran slow
@@ -380,9 +383,13 @@ def analyze(
     files.append(write(out / "trial_metrics.csv", metrics.to_csv(index=False)))
     files.append(write(out / "cell_means.csv", cell_means.to_csv(index=False)))
     if figures:
-        files += plots.write_boxplots(cell_means, METRICS, out, levels=levels)
+        # one column for a boxplot, two for a panel per method (analysis.figures)
+        files += plots.write_boxplots(
+            cell_means, METRICS, out, levels=levels, width="single",
+            posthoc={m: stats[m].posthoc for m in METRICS},
+        )  # fmt: skip
         files += plots.write_trajectory_figures(
-            study.samples, used, study.environments, out, levels=levels
+            study.samples, used, study.environments, out, levels=levels, width="double"
         )
 
     breakdowns: list[Breakdown] = []
@@ -1007,6 +1014,17 @@ def link(path: Path, out: Path) -> str:
     return f"[{rel}]({rel})"
 
 
+def _figure_lines(pngs: Sequence[Path], files: Sequence[Path], out: Path) -> list[str]:
+    """Each PNG embedded, followed by links to the same figure's other formats."""
+    lines = []
+    for png in pngs:
+        others = [p for p in files if p.parent == png.parent and p.stem == png.stem and p != png]
+        lines += [f"![{png.stem}]({png.name})", ""]
+        if others:
+            lines += ["Vector: " + ", ".join(link(p, out) for p in others), ""]
+    return lines
+
+
 def _report_text(
     study: StudyData,
     metrics: pd.DataFrame,
@@ -1119,12 +1137,20 @@ def _report_text(
     pngs = [p for p in files if p.suffix == ".png"]
     lines += ["## Figures", ""]
     if pngs:
-        lines += ["Boxplots of the participant means (Fig. 7):", ""]
-        lines += [f"![{p.stem}]({p.name})" for p in pngs if p.name.startswith("boxplot_")]
+        lines += [
+            "PNG at 300 dpi, with PDF and SVG (vector) beside each; boxplots one IEEE column "
+            "(3.5 in) wide, trajectory figures two (7.16 in). Boxplots of the participant means "
+            "(Fig. 7); brackets mark the pairs whose Holm-corrected paired t-test is "
+            "significant (* p < .05, ** p < .01, *** p < .001):",
+            "",
+        ]
+        lines += _figure_lines([p for p in pngs if p.name.startswith("boxplot_")], files, out)
         lines += ["", "Top-down gripper paths of the analysed trials per environment and "
-                  "method (Fig. 8; red target, grey other objects, blue obstacle, green "
-                  "place):", ""]  # fmt: skip
-        lines += [f"![{p.stem}]({p.name})" for p in pngs if p.name.startswith("trajectories_")]
+                  "method (Fig. 8; red target, grey other objects, blue pole, green "
+                  "place, white triangle start; the legend names each method's colour):",
+                  ""]  # fmt: skip
+        trajectories = [p for p in pngs if p.name.startswith("trajectories_")]
+        lines += _figure_lines(trajectories, files, out)
     else:
         lines.append("Not drawn (figures were turned off).")
     lines.append("")
