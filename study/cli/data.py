@@ -32,6 +32,7 @@ class ExportFormat(StrEnum):
 
     csv = "csv"
     parquet = "parquet"
+    hdf5 = "hdf5"
 
 
 @app.command()
@@ -42,8 +43,23 @@ def export(
     ] = Path("export"),
     fmt: Annotated[
         list[ExportFormat] | None,
-        typer.Option("--format", help="csv, parquet, or both (repeat the option)."),
+        typer.Option(
+            "--format",
+            help="csv or parquet: every table, one file each; hdf5: the completed trials as"
+            " one robomimic dataset, robomimic.hdf5 (needs h5py: pip install"
+            " 'ngsc-study[learning]'). Repeat the option for several; default csv and parquet.",
+        ),
     ] = None,
+    valid_fraction: Annotated[
+        float,
+        typer.Option(
+            "--valid-fraction",
+            min=0.0,
+            max=1.0,
+            help="hdf5: the share of the demos in mask/valid (a trial's side is fixed by a"
+            " hash of its participant and schedule index; the rest are in mask/train).",
+        ),
+    ] = 0.1,
     force: Annotated[
         bool,
         typer.Option(
@@ -53,18 +69,28 @@ def export(
         ),
     ] = False,
 ) -> None:
-    """Export every table (trials, samples, events, ...) as CSV and Parquet.
+    """Export every table (trials, samples, events, ...) as CSV and Parquet, or for robomimic.
 
     Reads only (a read-only database or folder works). The files are written
     beside --out first and moved in place at the end, so an interrupted or
     failed export changes nothing, and a folder that is not empty is refused
     unless --force.
 
-    Example: study export --db study.db --out export/ --format csv --format parquet
-    """
-    from study.record.export import FORMATS, check_out_dir, export_database
+    --format hdf5 writes robomimic.hdf5 in robomimic's dataset layout: one
+    demo per completed trial (practice trials and timeouts included and
+    marked, aborted attempts left out), the executed command as the actions,
+    the gripper pose, the user's command and the controller's internals as
+    observations, the trial's method, participant and outcome as the demo's
+    attributes, and filter keys per method, participant, environment,
+    outcome and train/valid (study.record.export_hdf5 has the layout).
 
-    formats = tuple(f.value for f in fmt) if fmt else FORMATS
+    Example: study export --db study.db --out export/ --format csv --format parquet
+
+    Example: study export --db study.db --out demos/ --format hdf5
+    """
+    from study.record.export import DEFAULT_FORMATS, check_out_dir, export_database
+
+    formats = tuple(dict.fromkeys(f.value for f in fmt)) if fmt else DEFAULT_FORMATS
     url = open_db_or_fail(db, "read")
     try:
         check_out_dir(out, force=force)
@@ -87,9 +113,17 @@ def export(
 
     try:
         with progress:
-            exported = export_database(url, out, formats=formats, progress=tick, force=force)
+            exported = export_database(
+                url,
+                out,
+                formats=formats,
+                progress=tick,
+                force=force,
+                valid_fraction=valid_fraction,
+            )
     except KeyboardInterrupt:
-        again = shlex.join(["study", "export", "--db", db, "--out", str(out)])
+        given = [arg for f in fmt or () for arg in ("--format", f.value)]
+        again = shlex.join(["study", "export", "--db", db, "--out", str(out), *given])
         make_console(stderr=True).print(
             f"interrupted: nothing was exported, {out} is as it was; run `{again}` again",
             markup=False,
@@ -100,7 +134,10 @@ def export(
     console = make_console()
     for t in exported:
         files = ", ".join(str(p) for p in t.paths)
-        console.print(f"{t.table}: {t.rows} rows -> {files}", markup=False)
+        if t.demos is None:
+            console.print(f"{t.table}: {t.rows} rows -> {files}", markup=False)
+        else:
+            console.print(f"{t.table}: {t.demos} demos, {t.rows} samples -> {files}", markup=False)
 
 
 @functools.wraps(analyze_command)

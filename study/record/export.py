@@ -1,10 +1,16 @@
-"""Export the study database as CSV and Parquet, one file per table.
+"""Export the study database as CSV and Parquet, one file per table, or for robot learning.
 
-Every row is exported, aborted attempts and practice trials included (the
-columns ``status`` and ``practice`` tell them apart; see `study.record.schema`).
-Rows stream in chunks, so a full study (about 1.5 million samples) never
-sits in memory at once; Parquet columns get their types from the declared
-schema (`study.record.schema`), not from the first chunk.
+The formats: ``csv`` and ``parquet`` write every table (`EXPORT_TABLES`);
+``hdf5`` writes the completed trials as one robomimic dataset,
+``robomimic.hdf5`` (`study.record.export_hdf5`, which needs h5py). The
+default is csv and parquet.
+
+In the tables every row is exported, aborted attempts and practice trials
+included (the columns ``status`` and ``practice`` tell them apart; see
+`study.record.schema`). Rows stream in chunks, so a full study (about 1.5
+million samples) never sits in memory at once; Parquet columns get their
+types from the declared schema (`study.record.schema`), not from the first
+chunk. The hdf5 file holds one trial's samples in memory at a time.
 
 The files are written into a temporary folder beside ``out_dir`` and swapped
 in when every table is written: an export that fails or is interrupted
@@ -17,6 +23,7 @@ Example::
 
     from study.record.export import export_database
     export_database("study.db", "export", formats=("csv", "parquet"))
+    export_database("study.db", "demos", formats=("hdf5",))  # demos/robomimic.hdf5
 """
 
 from __future__ import annotations
@@ -48,15 +55,23 @@ EXPORT_TABLES = (
     "events",
     "samples",
 )
-FORMATS = ("csv", "parquet")
+#: Formats of the tables, one file per table each.
+TABLE_FORMATS = ("csv", "parquet")
+#: Every format: the tables', and ``hdf5`` (the completed trials for robomimic).
+FORMATS = (*TABLE_FORMATS, "hdf5")
+#: What an export writes when no format is given.
+DEFAULT_FORMATS = TABLE_FORMATS
 CHUNK_ROWS = 50_000
 
 
 @dataclass(frozen=True)
 class ExportedTable:
+    """One table written (``demos`` None), or the robomimic file (``rows`` are its samples)."""
+
     table: str
     rows: int
     paths: tuple[Path, ...]
+    demos: int | None = None
 
 
 def _arrow_type(column: Any) -> pa.DataType:
@@ -85,8 +100,10 @@ def _csv_value(v: Any) -> Any:
 
 
 def export_file_names() -> frozenset[str]:
-    """Every file name an export writes (``trials.csv``, ``trials.parquet``, ...)."""
-    return frozenset(f"{t}.{f}" for t in EXPORT_TABLES for f in FORMATS)
+    """Every file name an export writes (``trials.csv``, ``trials.parquet``, ..., the hdf5 file)."""
+    from study.record.export_hdf5 import HDF5_FILE
+
+    return frozenset({*(f"{t}.{f}" for t in EXPORT_TABLES for f in TABLE_FORMATS), HDF5_FILE})
 
 
 def check_out_dir(out_dir: str | os.PathLike[str], *, force: bool = False) -> None:
@@ -125,19 +142,29 @@ def export_database(
     db: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
     *,
-    formats: Sequence[str] = FORMATS,
+    formats: Sequence[str] = DEFAULT_FORMATS,
     progress: Callable[[str, int, int], None] | None = None,
     force: bool = False,
+    valid_fraction: float | None = None,
 ) -> list[ExportedTable]:
-    """Write every table of the study database ``db`` into ``out_dir`` in ``formats``.
+    """Write the study database ``db`` into ``out_dir`` in ``formats`` (module docstring).
 
-    ``progress(table, rows_done, rows_total)`` is called after each chunk. A
-    non-empty ``out_dir`` raises `OutputWriteError` unless ``force`` (and it
-    holds only an earlier export); the returned paths are in ``out_dir``.
+    ``progress(table, rows_done, rows_total)`` is called after each chunk of
+    a table, and ``progress("robomimic.hdf5", trials_done, trials_total)``
+    after each trial of the hdf5 file. A non-empty ``out_dir`` raises
+    `OutputWriteError` unless ``force`` (and it holds only an earlier
+    export); so does ``hdf5`` without h5py. ``valid_fraction``: the share of
+    the hdf5 file's demos in ``mask/valid`` (default
+    `study.record.export_hdf5.VALID_FRACTION`). The returned paths are in
+    ``out_dir``.
     """
+    from study.record import export_hdf5
+
     for f in formats:
         if f not in FORMATS:
-            raise ValueError(f"export format must be csv or parquet, got {f!r}")
+            raise ValueError(f"export format must be one of {', '.join(FORMATS)}, got {f!r}")
+    if "hdf5" in formats:
+        export_hdf5.require_h5py()
     out = Path(out_dir)
     check_out_dir(out, force=force)
     engine = storage.open_engine(db)
@@ -145,14 +172,26 @@ def export_database(
     try:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
-        results = _write_tables(engine, tmp, formats, progress)
+        tables = [f for f in TABLE_FORMATS if f in formats]
+        results = _write_tables(engine, tmp, tables, progress) if tables else []
+        if "hdf5" in formats:
+            fraction = export_hdf5.VALID_FRACTION if valid_fraction is None else valid_fraction
+            written = export_hdf5.write_robomimic(
+                engine, tmp / export_hdf5.HDF5_FILE, valid_fraction=fraction, progress=progress
+            )
+            results.append(
+                ExportedTable("robomimic", written.samples, (written.path,), written.demos)
+            )
         _swap_in(tmp, out)
     except OSError as e:
         raise OutputWriteError(f"cannot write the export to {out}: {e.strerror or e}") from e
     finally:
         engine.dispose()
         shutil.rmtree(tmp, ignore_errors=True)
-    return [ExportedTable(r.table, r.rows, tuple(out / p.name for p in r.paths)) for r in results]
+    return [
+        ExportedTable(r.table, r.rows, tuple(out / p.name for p in r.paths), r.demos)
+        for r in results
+    ]
 
 
 def _swap_in(tmp: Path, out: Path) -> None:
