@@ -235,17 +235,27 @@ def _fresh_environment(root: Path) -> Path:
     return python
 
 
-@pytest.mark.slow
-def test_the_example_plugin_installed_runs_a_five_method_dry_run(paper_text, tmp_path) -> None:
-    python = _fresh_environment(tmp_path / "venv")
-    source = tmp_path / "plugin"  # a copy: the build writes into the source folder
+@pytest.fixture(scope="module")
+def plugin_env(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str]]:
+    """A fresh environment with the example plugin installed: (its python, the env variables)."""
+    root = tmp_path_factory.mktemp("plugin-env")
+    python = _fresh_environment(root / "venv")
+    source = root / "plugin"  # a copy: the build writes into the source folder
     subprocess.run(["cp", "-r", str(EXAMPLE), str(source)], check=True)
     env = {**os.environ, "PIP_DISABLE_PIP_VERSION_CHECK": "1", "PYTHONPATH": str(REPO)}
     subprocess.run(
         [str(python), "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
          str(source)],
-        check=True, env=env, cwd=tmp_path,
+        check=True, env=env, cwd=root,
     )  # fmt: skip
+    return python, env
+
+
+@pytest.mark.slow
+def test_the_example_plugin_installed_runs_a_five_method_dry_run(
+    paper_text, tmp_path, plugin_env
+) -> None:
+    python, env = plugin_env
     listed = subprocess.run(
         [str(python), "-m", "study.cli", "methods"], env=env, cwd=tmp_path,
         capture_output=True, text=True, check=True,
@@ -305,3 +315,44 @@ def test_the_example_plugin_installed_runs_a_five_method_dry_run(paper_text, tmp
     table_one = [line for line in report.splitlines() if line.startswith("| PF ")]
     assert len(table_one) >= 2  # Table I and the Safety table
     assert "Repeated-measures ANOVA: F(4, 36)" in report
+
+
+@pytest.mark.slow
+def test_a_sweep_over_a_plugin_s_parameter(paper_text, tmp_path, plugin_env) -> None:
+    python, env = plugin_env
+    text = protocol_text(paper_text, ["DC", "PF"], 2)
+    text = mutate(text, 'environments = ["E1", "E2", "E3", "E4"]', 'environments = ["E1"]')
+    text = mutate(text, "trials_per_method = 1", "trials_per_method = 0")
+    (tmp_path / "two.toml").write_text(text, encoding="utf-8")
+    (tmp_path / "sweep.toml").write_text(
+        'name = "pf-repulsion"\nprotocol = "two.toml"\nreplicates = 1\n\n'
+        '[fixed]\n"design.sets" = 1\n\n'
+        '[grid]\n"controllers.potential_field.repulsion" = [0.0, 4.0]\n',
+        encoding="utf-8",
+    )
+    done = subprocess.run(
+        [str(python), "-m", "study.cli", "sweep", "sweep.toml", "--out", "sw", "--workers", "1",
+         "--no-report"],
+        env=env, cwd=tmp_path, capture_output=True, text=True,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    manifest = json.loads((tmp_path / "sw" / "manifest.json").read_text())
+    cohorts = [co for cell in manifest["cells"] for co in cell["cohorts"]]
+    assert len(cohorts) == 2 and all(co["complete"] for co in cohorts)
+    weights = []
+    for cohort in sorted(cohorts, key=lambda c: c["dir"]):
+        folder = tmp_path / "sw" / cohort["dir"]
+        db = sqlite3.connect(folder / "study.db")
+        try:
+            weights.append(
+                db.execute(
+                    "SELECT max(json_extract(extras, '$.repulsion_weight')), count(*) FROM samples"
+                    " JOIN trials ON trials.id = samples.trial_id WHERE trials.method = 'PF'"
+                    " AND trials.status = 'completed'"
+                ).fetchone()
+            )
+        finally:
+            db.close()
+    # no repulsion in the first cell, some in the second: the grid's value ran
+    assert weights[0][0] == 0.0 and weights[0][1] > 0
+    assert weights[1][0] > 0.0 and weights[1][1] > 0
