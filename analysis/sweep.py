@@ -1170,7 +1170,7 @@ def cell_safety_figure(
     bars = ax.bar(
         x,
         [float(pooled_pct.get(m, math.nan)) for m in levels],
-        color=[plots.METHOD_COLORS.get(m, "#999999") for m in levels],
+        color=[style.color for style in plots.method_styles(levels).values()],
         alpha=0.5,
         label="pooled",
     )
