@@ -99,6 +99,14 @@ def analyze_command(
     figures: Annotated[
         bool, typer.Option("--figures/--no-figures", help="Draw the boxplots and trajectories.")
     ] = True,
+    figure_width: Annotated[
+        Literal["default", "single", "double"],
+        typer.Option(
+            "--figure-width",
+            help="Figure width: default (boxplots one column, 3.5 in; trajectories two, 7.16"
+            " in), or single / double for every figure.",
+        ),
+    ] = "default",
     progress: Annotated[
         bool, typer.Option("--progress/--no-progress", help="Progress bar while loading.")
     ] = True,
@@ -124,6 +132,7 @@ def analyze_command(
             slow_trials=slow_trials,
             missing=missing,
             figures=figures,
+            figure_width=figure_width,
             progress=progress,
         )
     except (Error, SQLAlchemyError) as e:
@@ -146,6 +155,7 @@ def run_analyze(
     slow_trials: Literal["keep", "exclude"] = "keep",
     missing: Literal["mixedlm", "refuse"] = "mixedlm",
     figures: bool = True,
+    figure_width: Literal["default", "single", "double"] = "default",
     progress: bool = True,
 ) -> None:
     """`analyze_command`'s work, raising its errors (`study analyze` prints them its way)."""
@@ -170,6 +180,7 @@ def run_analyze(
             missing=missing,
             progress=progress,
             figures=figures,
+            figure_width=None if figure_width == "default" else figure_width,
             echo=lambda msg: typer.echo(msg, err=msg.startswith("WARNING")),
         )
     typer.echo(f"Report: {result.report_path}")

@@ -44,7 +44,7 @@ import pandas as pd
 import sqlalchemy as sa
 
 from analysis import figures as plots
-from analysis import tables
+from analysis import questionnaires, tables
 from analysis.errors import AnalysisWarning, InvalidOptionError, NoDataError, SchemaError
 from analysis.load import StudyData, load_study
 from analysis.load import make_engine as _make_engine
@@ -143,6 +143,8 @@ class AnalysisResult:
     safety_cells: pd.DataFrame
     safety_stats: SafetyStats
     breakdowns: list[Breakdown] = field(default_factory=list)
+    #: the questionnaires' tables and tests (`analysis.questionnaires`)
+    questionnaires: questionnaires.QuestionnaireResult | None = None
 
 
 def _verify(db_url: str | sa.Engine) -> tuple[list[str], str | None]:
@@ -262,6 +264,7 @@ def analyze(
     figures: bool = True,
     echo: Callable[[str], None] | None = None,
     slow_trials: SlowPolicy = "keep",
+    figure_width: plots.Width | None = None,
 ) -> AnalysisResult:
     """Analyse the study in ``db_url`` and write the report into ``out_dir``; return the result.
 
@@ -275,7 +278,8 @@ def analyze(
     ``.pdf`` and ``.svg``; boxplots one column wide, trajectories two:
     `analysis.figures`), optional ``by_set/`` and ``by_environment/``
     breakdowns, and ``report.md`` linking exactly these files
-    (``figures=False`` skips the figures). ``exclude_not_run``
+    (``figures=False`` skips the figures; ``figure_width`` "single" or
+    "double" sets every figure's width). ``exclude_not_run``
     leaves out the participants with no completed trial yet (a pilot, a study
     in progress), each listed as an exclusion with that reason. ``slow_trials``
     keeps (default) or leaves out of the metrics the trials whose loop ran slow
@@ -383,14 +387,16 @@ def analyze(
     files.append(write(out / "trial_metrics.csv", metrics.to_csv(index=False)))
     files.append(write(out / "cell_means.csv", cell_means.to_csv(index=False)))
     if figures:
-        # one column for a boxplot, two for a panel per method (analysis.figures)
+        # one column for a boxplot, two for a panel per method (analysis.figures),
+        # unless ``figure_width`` says otherwise
         files += plots.write_boxplots(
-            cell_means, METRICS, out, levels=levels, width="single",
+            cell_means, METRICS, out, levels=levels, width=figure_width or "single",
             posthoc={m: stats[m].posthoc for m in METRICS},
         )  # fmt: skip
         files += plots.write_trajectory_figures(
-            study.samples, used, study.environments, out, levels=levels, width="double"
-        )
+            study.samples, used, study.environments, out, levels=levels,
+            width=figure_width or "double",
+        )  # fmt: skip
 
     breakdowns: list[Breakdown] = []
     for flag, factor, folder in (
@@ -415,6 +421,14 @@ def analyze(
             breakdowns.append(Breakdown(factor, str(level), sub_table, sub_stats, sub_files))
             notes += [f"[{factor} = {level}] {w}" for w in _merge_metric_notes(sub_stats)]
 
+    # The answers of the participants analysed here; trial-level ones not about excluded trials.
+    answers = questionnaires.analyse_questionnaires(
+        db_url, out, levels=levels, participants=subjects, missing=missing, figures=figures,
+        excluded_trials=[int(e.target) for e in exclusions if e.kind == "trial"],
+    )  # fmt: skip
+    files += answers.files
+    notes += [f"questionnaires: {w}" for w in answers.warnings]
+
     for note in notes:
         warnings.warn(note, AnalysisWarning, stacklevel=2)
         say(f"WARNING: {note}")
@@ -424,6 +438,7 @@ def analyze(
     text = _report_text(
         study, metrics, cell_means, table, stats, breakdowns, files, notes, exclusions,
         failures, missing, levels, out, slow_trials, safety_lines, verification,
+        questionnaires.section_lines(answers, out),
     )  # fmt: skip
     write(report_path, text)
     say(f"Wrote {len(files) + 1} files to {out} (see {report_path})")
@@ -440,6 +455,7 @@ def analyze(
         safety_cells=safety_cells,
         safety_stats=safety_stats,
         breakdowns=breakdowns,
+        questionnaires=answers,
     )
 
 
@@ -1042,6 +1058,7 @@ def _report_text(
     slow_trials: str = "keep",
     safety_lines: Sequence[str] = (),
     verification: Sequence[str] = (),
+    questionnaire_lines: Sequence[str] = (),
 ) -> str:
     t = study.trials
     main = t[~t["practice"].fillna(False).astype(bool)]
@@ -1134,6 +1151,7 @@ def _report_text(
     lines += ["Files: " + ", ".join(link(p, out) for p in stat_files), ""]
     lines += ["### ANOVA", "", (out / "anova.md").read_text().rstrip(), ""]
     lines += ["### Pairwise comparisons (Holm)", "", (out / "posthoc.md").read_text().rstrip(), ""]
+    lines += questionnaire_lines
     pngs = [p for p in files if p.suffix == ".png"]
     lines += ["## Figures", ""]
     if pngs:

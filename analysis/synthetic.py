@@ -108,7 +108,8 @@ def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[s
 
     The keys are the tables of `study.record.schema` ("meta", "studies",
     "protocols", "environments", "participants", "trials", "samples",
-    "events"); each frame has its table's columns in table order, NaN/None
+    "events", and the empty "responses", "response_items" and "stations");
+    each frame has its table's columns in table order, NaN/None
     where the column is NULL. `write_tables` writes them.
     """
     rng = np.random.default_rng(config.seed)
@@ -200,6 +201,11 @@ def make_synthetic_tables(config: SyntheticConfig = SyntheticConfig()) -> dict[s
         "trials": trials,
         "samples": samples_frame,
         "events": _events(aborts, trials, samples_frame, specs),
+        # a synthetic study asks no questionnaires (`write_synthetic_responses` adds answers)
+        # and has no station: these tables are empty
+        "responses": pd.DataFrame(),
+        "response_items": pd.DataFrame(),
+        "stations": pd.DataFrame(),
     }
     return {name: _conform(frame, Base.metadata.tables[name]) for name, frame in frames.items()}
 
@@ -520,3 +526,150 @@ def write_synthetic_study(
 ) -> sa.Engine:
     """Write a synthetic study into ``db`` (a URL or Engine) and return the Engine."""
     return write_tables(db, make_synthetic_tables(config))
+
+
+@dataclass(frozen=True)
+class SyntheticAnswers:
+    """Questionnaire answers with known method effects, for a synthetic study's trials.
+
+    Three of the built-in instruments (`study.config.questionnaires`):
+    ``trial_items`` after every completed trial (ordinal, 1-7: the mean per
+    method plus a participant offset plus noise, rounded and clipped),
+    ``nasa_tlx`` once per method in the last set (interval, six subscales
+    0-100 in steps of 5, the score their mean; the synthetic trials are not
+    in method blocks, so the last trial of each method in the set stands
+    for its block, ``block_index`` the method's position), and
+    ``mode_ranking`` at the end of the session (each participant ranks the
+    methods by ``preference`` plus noise, most preferred first).
+    """
+
+    in_control: dict[str, float] = field(
+        default_factory=lambda: {"DC": 6.0, "NG": 5.0, "LB": 3.0, "OA": 5.0}
+    )
+    robot_helped: dict[str, float] = field(
+        default_factory=lambda: {"DC": 2.0, "NG": 5.5, "LB": 4.5, "OA": 5.0}
+    )
+    #: the mean of every TLX subscale per method (0-100)
+    tlx: dict[str, float] = field(
+        default_factory=lambda: {"DC": 45.0, "NG": 30.0, "LB": 60.0, "OA": 40.0}
+    )
+    #: a latent preference per method: the rankings follow it, with noise
+    preference: dict[str, float] = field(
+        default_factory=lambda: {"DC": 0.0, "NG": 2.0, "LB": -2.0, "OA": 1.0}
+    )
+    likert_participant_sd: float = 0.4
+    likert_answer_sd: float = 0.7
+    tlx_participant_sd: float = 6.0
+    tlx_answer_sd: float = 6.0
+    ranking_sd: float = 0.7
+    instruments: tuple[str, ...] = ("trial_items", "nasa_tlx", "mode_ranking")
+    #: ``responses.source`` of every answer
+    source: str = "simulated"
+    seed: int = 0
+
+
+_TLX_ITEMS = ("mental", "physical", "temporal", "performance", "effort", "frustration")
+
+
+def make_synthetic_responses(
+    tables: dict[str, pd.DataFrame], answers: SyntheticAnswers = SyntheticAnswers()
+) -> dict[str, pd.DataFrame]:
+    """The ``responses`` and ``response_items`` of `SyntheticAnswers` for ``tables``' trials."""
+    rng = np.random.default_rng(answers.seed)
+    trials = tables["trials"]
+    done = trials[(trials["status"] == "completed") & ~trials["practice"].astype(bool)]
+    responses: list[dict[str, object]] = []
+    items: list[dict[str, object]] = []
+
+    def respond(
+        pid: int, instrument: str, occasion: str, after: str, trial: Any, **row: Any
+    ) -> int:
+        rid = len(responses) + 1
+        responses.append(
+            {
+                "id": rid,
+                "participant_id": int(pid),
+                "instrument": instrument,
+                "occasion": occasion,
+                "after": after,
+                "set_index": None if trial is None else int(trial["set_index"]),
+                "block_index": None,
+                "schedule_index": None if trial is None else int(trial["schedule_index"]),
+                "trial_id": None if trial is None else int(trial["id"]),
+                "method": None if trial is None else str(trial["method"]),
+                "method_label": None if trial is None else str(trial["method_label"]),
+                "kind": "scale",
+                "scale": "ordinal",
+                "score": None,
+                "source": answers.source,
+                "protocol_hash": PROTOCOL_HASH,
+                "submitted_at": SYNTHETIC_TIME,
+                **row,
+            }
+        )
+        return rid
+
+    for pid, mine in done.groupby("participant_id", sort=True):
+        mine = mine.sort_values("schedule_index")
+        control_offset = rng.normal(0.0, answers.likert_participant_sd)
+        helped_offset = rng.normal(0.0, answers.likert_participant_sd)
+        tlx_offset = rng.normal(0.0, answers.tlx_participant_sd)
+        if "trial_items" in answers.instruments:
+            for _, t in mine.iterrows():
+                rid = respond(pid, "trial_items", f"trial:{t['schedule_index']}", "trial", t,
+                              block_index=int(t["block_index"]))  # fmt: skip
+                for item, means, offset in (
+                    ("in_control", answers.in_control, control_offset),
+                    ("robot_helped", answers.robot_helped, helped_offset),
+                ):
+                    v = means[t["method"]] + offset + rng.normal(0.0, answers.likert_answer_sd)
+                    value = float(np.clip(np.round(v), 1, 7))
+                    items.append({"response_id": rid, "item": item, "value": value, "method": None})
+        if "nasa_tlx" in answers.instruments:
+            last_set = mine[mine["set_index"] == mine["set_index"].max()]
+            methods = list(dict.fromkeys(m for m in METHODS if m in set(last_set["method"])))
+            methods += sorted(set(last_set["method"]) - set(methods))
+            for k, method in enumerate(methods, start=1):
+                t = last_set[last_set["method"] == method].iloc[-1]
+                values = [
+                    float(np.clip(5 * np.round(
+                        (answers.tlx[method] + tlx_offset + rng.normal(0, answers.tlx_answer_sd))
+                        / 5), 0, 100))
+                    for _ in _TLX_ITEMS
+                ]  # fmt: skip
+                rid = respond(pid, "nasa_tlx", f"block:{t['set_index']}:{k}", "block", t,
+                              block_index=k, scale="interval",
+                              score=float(np.mean(values)))  # fmt: skip
+                items += [
+                    {"response_id": rid, "item": item, "value": v, "method": None}
+                    for item, v in zip(_TLX_ITEMS, values, strict=True)
+                ]
+        if "mode_ranking" in answers.instruments:
+            methods = [m for m in METHODS if m in set(trials["method"])]
+            methods += sorted(set(trials["method"]) - set(methods))
+            noisy = {m: answers.preference.get(m, 0.0) + rng.normal(0, answers.ranking_sd)
+                     for m in methods}  # fmt: skip
+            order = sorted(methods, key=lambda m: -noisy[m])
+            rid = respond(pid, "mode_ranking", "session", "session", None, kind="ranking")
+            items += [
+                {"response_id": rid, "item": LABELS.get(m, m), "value": float(r), "method": m}
+                for r, m in enumerate(order, start=1)
+            ]
+    return {
+        "responses": _conform(pd.DataFrame(responses), Base.metadata.tables["responses"]),
+        "response_items": _conform(
+            pd.DataFrame(items, columns=["response_id", "item", "value", "method"]),
+            Base.metadata.tables["response_items"],
+        ),
+    }
+
+
+def write_synthetic_responses(
+    db: str | sa.Engine,
+    tables: dict[str, pd.DataFrame],
+    answers: SyntheticAnswers = SyntheticAnswers(),
+) -> dict[str, pd.DataFrame]:
+    """Add the answers of `make_synthetic_responses` to ``db``, which holds ``tables``; the rows."""
+    rows = make_synthetic_responses(tables, answers)
+    write_tables(db, rows)
+    return rows

@@ -150,3 +150,11 @@ class OutputPathError(Error, ValueError):
 class OutputWriteError(Error):
     """An output cannot be written: no permission, a read-only file system, a full disk, or
     a folder that is not empty (``study export`` without ``--force``)."""
+
+
+class QuestionnaireError(Error, ValueError):
+    """An answer a questionnaire refuses (missing item, out of range, a bad ranking)."""
+
+
+class ServeError(Error, ValueError):
+    """``study serve`` cannot start as asked (a public address without a token, a bad port)."""

@@ -435,7 +435,18 @@ ALLOWED: dict[str, Rule] = {
         )
     ),
     "study.design": Rule(("study.config", "study.errors")),
-    "study.runtime": Rule(("study", "ngsc", "analysis"), deny=("study.cli",)),
+    "study.runtime": Rule(("study", "ngsc", "analysis"), deny=("study.cli", "study.web")),
+    "study.web": Rule(
+        (
+            "ngsc",
+            "study.errors",
+            "study.strict",
+            "study.record",
+            "study.config",
+            "study.design",
+            "study.runtime",
+        )
+    ),
     "study.cli": ANYTHING,
     "analysis": Rule(("study.record.schema",)),
     "ngsc": Rule(),

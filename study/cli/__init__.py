@@ -8,6 +8,7 @@
 - `power_cmd`: ``power`` (power curves and the preregistration's sample size);
 - `replay_cmd`: ``replay`` (a stored trial as a video from the participant's camera);
 - `methods_cmd`: ``methods`` (the control methods installed, built-in and plugins);
+- `serve_cmd`: ``serve`` (the questionnaire pages and the live dashboard, `study.web`);
 - `devices_cmd`: ``devices``;
 - `station`: ``check-station``;
 - `policy`: ``train-policy``, ``policy-figures`` (`train_policy`, `policy_figures`);
@@ -92,3 +93,4 @@ app.add_typer(__import__("study.cli.sweep_cmd", fromlist=["app"]).app)  # sweep,
 app.add_typer(__import__("study.cli.power_cmd", fromlist=["app"]).app)  # power
 app.add_typer(__import__("study.cli.replay_cmd", fromlist=["app"]).app)  # replay
 app.add_typer(__import__("study.cli.methods_cmd", fromlist=["app"]).app)  # methods
+app.add_typer(__import__("study.cli.serve_cmd", fromlist=["app"]).app)  # serve

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import re
+import socket
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import typer
 from rich.table import Table
@@ -25,6 +27,7 @@ app = typer.Typer()
 
 #: ``study run --device`` (`study.runtime.teleop.DEVICES`)
 Device = Literal["joystick", "keyboard", "scripted"]
+Answers = Literal["terminal", "browser", "none"]
 
 
 def _window_size(text: str) -> tuple[int, int]:
@@ -128,6 +131,26 @@ def run(
             " the report.",
         ),
     ] = False,
+    answers: Annotated[
+        Answers | None,
+        typer.Option(
+            help="Where the participant answers the protocol's questionnaires: the station's"
+            " page of `study serve` (browser: the run waits for the answer), prompts at"
+            " this terminal, or none (left due, asked on a later run). Default: terminal;"
+            " none for scripted input.",
+        ),
+    ] = None,
+    station: Annotated[
+        str | None,
+        typer.Option(
+            help="This station's name on the live dashboard and in the participant page's"
+            " address (/station/NAME). Default: the host name.",
+        ),
+    ] = None,
+    serve_url: Annotated[
+        str,
+        typer.Option(help="Where `study serve` runs (shown with --answers browser)."),
+    ] = "http://127.0.0.1:8765",
     runner: Annotated[str, typer.Option(hidden=True, help="Trial runner (tests only).")] = (
         "pybullet"
     ),
@@ -139,7 +162,10 @@ def run(
     are never touched. The device is opened and checked before any trial
     starts: a missing joystick changes nothing in the database.
     Experimenter's messages (which key aborts, a paused trial, a slow loop)
-    go to this terminal, never to the participant's window.
+    go to this terminal, never to the participant's window. The protocol's
+    questionnaires are asked after the trials they follow, at this terminal
+    or (--answers browser) on the station's page of `study serve`; one left
+    unanswered by a stopped session is asked first on resume.
 
     Example: study run --participant P01 --db study.db --device keyboard
     """
@@ -206,6 +232,10 @@ def run(
             markup=False,
         )
 
+    station_name = station or socket.gethostname()
+    if answers is None:  # scripted input leaves them due (the summary counts them)
+        answers = "none" if runner == "scripted" or device == "scripted" else "terminal"
+    asker = _asker(answers, url, station_name, serve_url, tell)
     try:
         summary = run_participant(
             url,
@@ -218,6 +248,8 @@ def run(
             on_trial=show,
             allow_simulated_input=allow_scripted,
             on_notice=tell,
+            asker=asker,
+            station=station_name,
         )
     except KeyboardInterrupt:
         left = _abort_left_running(url, participant)
@@ -247,9 +279,34 @@ def run(
             f" next is trial {summary.next_index}",
             markup=False,
         )
+    if summary.answered or summary.questionnaires_due:
+        console.print(
+            f"{participant}: {summary.answered} questionnaire(s) answered now,"
+            f" {summary.questionnaires_due} still due",
+            markup=False,
+        )
     if summary.stopped:
         tell(f"stopped: {summary.stopped}; it runs again on resume: `{command}`")
         raise typer.Exit(code=1)
+
+
+def _asker(
+    answers: str, url: str, station: str, serve_url: str, tell: Callable[[str], None]
+) -> Any:
+    """The `study.runtime.questionnaires.Asker` of ``--answers`` (None: nobody answers)."""
+    from study.record.database import open_engine
+    from study.runtime.questionnaires import BrowserAsker, Due, TerminalAsker
+
+    if answers == "none":
+        return None
+    if answers == "terminal":
+        return TerminalAsker(lambda text: str(typer.prompt(text)), typer.echo)
+    page = f"{serve_url.rstrip('/')}/station/{station}"
+
+    def waiting(item: Due) -> None:
+        tell(f"questionnaire due: {item.instrument.id} ({item.occasion.key}); answer at {page}")
+
+    return BrowserAsker(open_engine(url), station, on_wait=waiting)
 
 
 def _abort_left_running(url: str, code: str) -> int:

@@ -108,6 +108,7 @@ from pydantic_core import CoreSchema, core_schema
 import ngsc
 from ngsc.geometry import TABLE_WORKSPACE, Cylinder, Environment, Pose, environment_spec
 from ngsc.task import TaskRules
+from study.config.questionnaires import Questionnaires
 from study.devices.mapping import JoystickMapping
 from study.errors import ParticipantConfigError, ProtocolError
 from study.participants.traits import PopulationSpec
@@ -650,6 +651,8 @@ class Protocol(StrictModel):
     environments: list[EnvironmentSpec] = Field(default_factory=list)
     #: the simulated participants' population (dry-runs only)
     simulation: Simulation = Field(default_factory=Simulation)
+    #: what participants are asked, and when (`study.config.questionnaires`); None: nothing
+    questionnaires: Questionnaires | None = None
 
     def environment(self, name: str) -> Environment:
         """The `ngsc` environment called ``name``: inline first, then the study's."""
@@ -751,6 +754,17 @@ def _cross_field_problems(p: Protocol) -> list[tuple[str, str]]:
             if re.search(rf"\b{code}\b", label, flags=re.IGNORECASE):
                 problems.append(
                     (f"labels.{_key(method)}", f"label {label!r} reveals a method name ({code})")
+                )
+    if p.questionnaires is not None:
+        for i, ask in enumerate(p.questionnaires.ask):
+            listed = ask.sets if isinstance(ask.sets, list) else []
+            beyond = [s for s in listed if s > p.design.sets]
+            if beyond:
+                problems.append(
+                    (
+                        f"questionnaires.ask[{i}].sets",
+                        f"set {beyond[0]} is beyond design.sets = {p.design.sets}",
+                    )
                 )
     if p.timing.trial_timeout_s * p.timing.control_rate_hz < 1:
         problems.append(("timing.trial_timeout_s", "a trial must last at least one control step"))
@@ -939,10 +953,17 @@ def allowed_protocol_changes(old: ProtocolFile, new: ProtocolFile) -> list[str]:
 
 
 def canonical_json(protocol: Protocol) -> str:
-    """The protocol as JSON with sorted keys and no whitespace: what the hash covers."""
+    """The protocol as JSON with sorted keys and no whitespace: what the hash covers.
+
+    A protocol without ``[questionnaires]`` leaves the key out, so that it
+    keeps the hash it had before questionnaires existed.
+    """
     # by_alias: the camera's keys as the file writes them (`study.sim.camera`)
+    tables = protocol.model_dump(mode="json", by_alias=True)
+    if tables.get("questionnaires") is None:
+        tables.pop("questionnaires", None)
     return json.dumps(
-        protocol.model_dump(mode="json", by_alias=True),
+        tables,
         sort_keys=True,
         separators=(",", ":"),
         allow_nan=False,

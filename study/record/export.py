@@ -7,8 +7,11 @@ default is csv and parquet.
 
 In the tables every row is exported, aborted attempts and practice trials
 included (the columns ``status`` and ``practice`` tell them apart; see
-`study.record.schema`). Rows stream in chunks, so a full study (about 1.5
-million samples) never sits in memory at once; Parquet columns get their
+`study.record.schema`), and so are the questionnaire answers
+(``responses`` and ``response_items``; ``responses.source`` marks the
+simulated ones). ``stations`` is not exported: it is the stations'
+operational state, not study data. Rows stream in chunks, so a full study
+(about 1.5 million samples) never sits in memory at once; Parquet columns get their
 types from the declared schema (`study.record.schema`), not from the first
 chunk. The hdf5 file holds one trial's samples in memory at a time.
 
@@ -54,6 +57,8 @@ EXPORT_TABLES = (
     "trials",
     "events",
     "samples",
+    "responses",
+    "response_items",
 )
 #: Formats of the tables, one file per table each.
 TABLE_FORMATS = ("csv", "parquet")

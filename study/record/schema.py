@@ -111,6 +111,32 @@ which is the practice set.
 ``events``
     id, trial_id, t_s, kind (one of `EVENT_KINDS`), detail (free text).
     Declared in `EVENT_COLUMNS`.
+``responses`` (since schema version 4)
+    One questionnaire answered by a participant (`study.config.questionnaires`):
+    id, participant_id, instrument (its id, e.g. ``nasa_tlx``), occasion
+    (``trial:<schedule_index>``, ``block:<set>:<block>``, ``set:<set>`` or
+    ``session``; unique with participant and instrument: an occasion is
+    answered once, a repeated submit stores nothing), after (``trial`` |
+    ``block`` | ``set`` | ``session``), set_index, block_index,
+    schedule_index and trial_id (the completed trial it followed; NULL for
+    ``session``, schedule_index and trial_id the set's or block's last
+    trial otherwise), method and method_label (the mode it is about; NULL
+    for ``set`` and ``session``), kind (``scale`` | ``ranking``), scale
+    (``interval``: analysed by rm-ANOVA, ``ordinal``: by Friedman's test),
+    score (the instrument's score, e.g. raw TLX 0-100, SUS 0-100; NULL when
+    it has none), source (``browser`` | ``terminal`` | ``simulated``: a
+    simulated participant's answers come from a placeholder model),
+    protocol_hash, submitted_at. Read-only once written (triggers).
+``response_items``
+    response_id, item (PK together), value, method. A scale: one row per
+    item (its id). A ranking: one row per mode, item its label, value its
+    rank (1 most preferred), method the method behind the label.
+``stations``
+    name (PK: the station's name, ``study run --station``), host, pid,
+    participant, state (`STATION_STATES`), trial_id, schedule_index,
+    schedule_length, method_label, environment, rate_hz (the running trial's
+    control rate over the last second), detail, started_at, updated_at.
+    Operational state, overwritten as the session goes; not study data.
 
 Samples and events of an attempt are written together with its final
 status in one transaction (`study.record.database.write_attempt`); aborted
@@ -180,7 +206,8 @@ from sqlalchemy.types import TypeEngine
 #: 2: trials gained device, simulated_input, screen_px, window_px and the loop's timing.
 #: 3: trials gained content_hash and rescue_path, environments protocol_hash; triggers guard
 #: completed trials, their samples and events against UPDATE and DELETE.
-SCHEMA_VERSION = 3
+#: 4: responses and response_items (questionnaires), stations (the live dashboard).
+SCHEMA_VERSION = 4
 
 #: ``P`` + 2-3 digits for a person, ``S`` + 2-3 digits for a simulated participant.
 PARTICIPANT_CODE_PATTERN = r"^[PS]\d{2,3}$"
@@ -199,6 +226,14 @@ EVENT_KINDS = (
     "abort",
     "note",
 )
+
+
+#: after which part of a session a questionnaire was asked (`study.config.questionnaires`)
+QUESTIONNAIRE_AFTER = ("trial", "block", "set", "session")
+#: who answered: a person in the browser or at the terminal, or a simulated participant
+RESPONSE_SOURCES = ("browser", "terminal", "simulated")
+#: what a station is doing (``stations.state``)
+STATION_STATES = ("idle", "trial", "questionnaire", "finished", "stopped")
 
 
 def _in(column: str, values: Sequence[str]) -> str:
@@ -414,6 +449,69 @@ events_table = Table(
 )
 
 
+class Response(Base):
+    """One questionnaire answered, once per occasion (the module docstring's ``responses``)."""
+
+    __tablename__ = "responses"
+    __table_args__ = (
+        UniqueConstraint("participant_id", "instrument", "occasion", name="response_once"),
+        CheckConstraint(_in("after", QUESTIONNAIRE_AFTER), name="response_after"),
+        CheckConstraint(_in("kind", ("scale", "ranking")), name="response_kind"),
+        CheckConstraint(_in("scale", ("interval", "ordinal")), name="response_scale"),
+        CheckConstraint(_in("source", RESPONSE_SOURCES), name="response_source"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), index=True)
+    instrument: Mapped[str] = mapped_column(String(32))
+    occasion: Mapped[str] = mapped_column(String(64))
+    after: Mapped[str] = mapped_column(String(8))
+    set_index: Mapped[int | None] = mapped_column(Integer)
+    block_index: Mapped[int | None] = mapped_column(Integer)
+    schedule_index: Mapped[int | None] = mapped_column(Integer)
+    trial_id: Mapped[int | None] = mapped_column(ForeignKey("trials.id"))
+    method: Mapped[str | None] = mapped_column(String(8))
+    method_label: Mapped[str | None] = mapped_column(String(64))
+    kind: Mapped[str] = mapped_column(String(8))
+    scale: Mapped[str] = mapped_column(String(8))
+    score: Mapped[float | None] = mapped_column(Float)
+    source: Mapped[str] = mapped_column(String(16))
+    protocol_hash: Mapped[str] = mapped_column(ForeignKey("protocols.hash"))
+    submitted_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class ResponseItem(Base):
+    """One item's value of a response; for a ranking one row per mode, its rank the value."""
+
+    __tablename__ = "response_items"
+
+    response_id: Mapped[int] = mapped_column(ForeignKey("responses.id"), primary_key=True)
+    item: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[float] = mapped_column(Float)
+    method: Mapped[str | None] = mapped_column(String(8))
+
+
+class StationState(Base):
+    """What a station is doing now, as its session last said (the live dashboard's source)."""
+
+    __tablename__ = "stations"
+
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    host: Mapped[str] = mapped_column(String(255))
+    pid: Mapped[int] = mapped_column(Integer)
+    participant: Mapped[str | None] = mapped_column(String(8))
+    state: Mapped[str] = mapped_column(String(16))
+    trial_id: Mapped[int | None] = mapped_column(Integer)
+    schedule_index: Mapped[int | None] = mapped_column(Integer)
+    schedule_length: Mapped[int | None] = mapped_column(Integer)
+    method_label: Mapped[str | None] = mapped_column(String(64))
+    environment: Mapped[str | None] = mapped_column(String(64))
+    rate_hz: Mapped[float | None] = mapped_column(Float)
+    detail: Mapped[str] = mapped_column(Text, default="")
+    started_at: Mapped[dt.datetime | None] = mapped_column(DateTime)
+    updated_at: Mapped[dt.datetime] = mapped_column(DateTime, default=utcnow)
+
+
 class Sample(Base):
     """One control step of an attempt (`SAMPLE_COLUMNS`)."""
 
@@ -486,6 +584,14 @@ END""",
 for _table in ("samples", "events"):
     for _sql in _sqlite_child_triggers(_table):
         SQLITE_TRIGGERS[_sql.split()[2]] = _sql
+for _table in ("responses", "response_items"):
+    for _op, _what in (("UPDATE", "read-only"), ("DELETE", "kept")):
+        SQLITE_TRIGGERS[f"{_table}_are_{_what.replace('-', '_')}"] = f"""CREATE TRIGGER
+    {_table}_are_{_what.replace("-", "_")}
+BEFORE {_op} ON {_table}
+BEGIN
+    SELECT RAISE(ABORT, 'questionnaire answers are {_what}: they cannot be changed');
+END"""
 
 # (``%%`` is ``%`` for the driver: psycopg reads the text as a parameterised statement.)
 _PG_FUNCTIONS = (
@@ -550,7 +656,13 @@ EXECUTE FUNCTION ngsc_rows_of_final_trials()"""
         f"{table}_are_not_truncated": f"""CREATE TRIGGER {table}_are_not_truncated
 BEFORE TRUNCATE ON {table} FOR EACH STATEMENT
 EXECUTE FUNCTION ngsc_refuse('the study''s {table} cannot be truncated')"""
-        for table in ("trials", "samples", "events")
+        for table in ("trials", "samples", "events", "responses", "response_items")
+    },
+    **{
+        f"{table}_are_read_only": f"""CREATE TRIGGER {table}_are_read_only
+BEFORE UPDATE OR DELETE ON {table} FOR EACH ROW
+EXECUTE FUNCTION ngsc_refuse('questionnaire answers are read-only: they cannot be changed')"""
+        for table in ("responses", "response_items")
     },
 }
 

@@ -322,8 +322,20 @@ def run_participant_to_end(
     runs one participant after another leaks nothing.
     """
     from study.runtime.session import run_participant
+    from study.runtime.simulated_answers import SimulatedAsker
 
     runner = _StopPoints(runner_factory(pf, code))
+    asker_engine = storage.open_engine(db) if pf.protocol.questionnaires is not None else None
+    # the answers' own seed, apart from the traits' and the trials' streams
+    asker = (
+        None
+        if asker_engine is None
+        else SimulatedAsker(
+            asker_engine,
+            participant_traits(pf, code),
+            seed=[pf.protocol.seed, participant_number(code), 2],
+        )
+    )
     consecutive = 0
     error: str | None = None
     try:
@@ -331,7 +343,7 @@ def run_participant_to_end(
         gc.collect()
         gc.freeze()
         while True:
-            summary = run_participant(db, code, runner, pf, rescue_dir=rescue_dir)
+            summary = run_participant(db, code, runner, pf, rescue_dir=rescue_dir, asker=asker)
             if summary.remaining == 0:
                 break
             if summary.stopped is None:
@@ -345,6 +357,8 @@ def run_participant_to_end(
     finally:
         gc.unfreeze()
         runner.close()
+        if asker_engine is not None:
+            asker_engine.dispose()
     return error
 
 

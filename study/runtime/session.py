@@ -45,6 +45,8 @@ from __future__ import annotations
 import json
 import os
 import re
+import threading
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -65,6 +67,7 @@ from study.errors import (
     StorageError,
     TrialAborted,
 )
+from study.record import answers
 from study.record import database as storage
 from study.record.recorder import TrialOutcome, TrialRecorder
 from study.record.schema import (
@@ -75,6 +78,8 @@ from study.record.schema import (
     Trial,
     utcnow,
 )
+from study.runtime import questionnaires
+from study.runtime.questionnaires import Asker
 from study.runtime.runner import Station, TrialRunner, TrialSpec
 from study.runtime.trial_loop import SLOW_FRACTION
 
@@ -427,6 +432,9 @@ class RunSummary:
     #: why the run stopped early (an aborted trial), or None
     stopped: str | None
     next_index: int | None
+    #: questionnaires answered in this run, and those still due at its end
+    answered: int = 0
+    questionnaires_due: int = 0
 
 
 def run_participant(
@@ -442,6 +450,8 @@ def run_participant(
     on_trial: Callable[[TrialReport], None] | None = None,
     allow_simulated_input: bool = False,
     on_notice: Callable[[str], None] | None = None,
+    asker: Asker | None = None,
+    station: str | None = None,
 ) -> RunSummary:
     """Run ``code``'s next pending trials with ``runner`` under ``pf``, in schedule order.
 
@@ -468,6 +478,16 @@ def run_participant(
     ``on_notice``): the report then counts it as simulated, not as a
     person, even if some of its trials were run by a person. Simulated
     participants (``S01``) need no permission.
+
+    Questionnaires (the protocol's ``[questionnaires]``): with an ``asker``,
+    every questionnaire due is asked before the first trial (those a stopped
+    session left unanswered) and after each completed trial, and its answer
+    stored once (`study.runtime.questionnaires`). A protocol with
+    questionnaires and no ``asker`` runs its trials and leaves them due.
+    ``station`` names the station in the ``stations`` table the live
+    dashboard reads: its state (trial, questionnaire, idle, finished,
+    stopped), the running trial and its loop rate, written about once a
+    second (`study.record.answers.set_station`).
     """
     validate_participant_code(code)
     engine = storage.open_engine(db)
@@ -484,6 +504,8 @@ def run_participant(
             on_trial=on_trial,
             allow_simulated_input=allow_simulated_input,
             on_notice=on_notice or (lambda _message: None),
+            asker=asker,
+            station_name=station,
         )
     finally:
         engine.dispose()
@@ -502,7 +524,21 @@ def _run(
     on_trial: Callable[[TrialReport], None] | None,
     allow_simulated_input: bool,
     on_notice: Callable[[str], None],
+    asker: Asker | None = None,
+    station_name: str | None = None,
 ) -> RunSummary:
+    board = _Board(engine, station_name, code)
+    answered = 0
+
+    def ask() -> None:
+        nonlocal answered
+        if asker is None or pf.protocol.questionnaires is None:
+            return
+        if not questionnaires.due(engine, pf, code):
+            return
+        board.set("questionnaire")
+        answered += questionnaires.run_questionnaires(engine, pf, code, asker)
+
     with Session(engine, expire_on_commit=False) as session:
         participant = storage.get_participant(session, code)
         changes = check_protocol(session, participant, pf, accept_protocol_change)
@@ -530,6 +566,7 @@ def _run(
             runner.close()
             raise
     try:
+        ask()  # what a stopped session left unanswered comes first
         for trial in pending[: max_trials if max_trials is not None else len(pending)]:
             spec = _spec(trial, code, length, pf, positions[trial.schedule_index])
             station = runner.station()
@@ -575,14 +612,19 @@ def _run(
                     )
                 )
 
+            board.trial(trial.id, spec, length, trial.environment, recorder)
             try:
-                result = runner.run(spec, recorder)
+                try:
+                    result = runner.run(spec, recorder)
+                finally:
+                    board.end_trial()
                 if not isinstance(result, TrialOutcome):
                     raise TypeError(f"{runner.name}.run returned {result!r}, not a TrialOutcome")
             except KeyboardInterrupt:
                 reason = "interrupted by the experimenter (Ctrl-C)"
                 recorder.abort(reason)
                 tell("aborted", reason=reason)
+                board.set("stopped", detail=reason)
                 raise
             except TrialAborted as e:
                 reason = str(e) or "aborted by the runner"
@@ -599,6 +641,10 @@ def _run(
             recorder.finish(result)
             completed += 1
             tell("completed", outcome=result.outcome)
+            board.set("idle")
+            ask()
+        if stopped is None:
+            ask()
     finally:
         if pending:
             runner.close()
@@ -606,7 +652,71 @@ def _run(
         live = storage.live_trials(session, participant.id)
         left = [t for t in live if t.status != "completed"]
         next_index = left[0].schedule_index if left else None
-    return RunSummary(code, len(recovered), completed, len(left), stopped, next_index)
+    if stopped is not None:
+        board.set("stopped", detail=stopped)
+    else:
+        board.set("idle" if left else "finished")
+    due_left = len(questionnaires.due(engine, pf, code))
+    return RunSummary(
+        code, len(recovered), completed, len(left), stopped, next_index, answered, due_left
+    )
+
+
+class _Board:
+    """What the live dashboard shows of this session: its ``stations`` row (`run_participant`).
+
+    Without a station name it does nothing. During a trial a thread writes
+    the loop's rate (control steps recorded per second of wall time over the
+    last second) about once a second.
+    """
+
+    def __init__(self, engine: Engine, station: str | None, code: str) -> None:
+        self.engine = engine
+        self.station = station
+        self.code = code
+        self._stop: threading.Event | None = None
+        self._thread: threading.Thread | None = None
+
+    def set(self, state: str, **fields: Any) -> None:
+        if self.station is not None:
+            answers.set_station(self.engine, self.station, state, participant=self.code, **fields)
+
+    def trial(
+        self, trial_id: int, spec: TrialSpec, length: int, environment: str, recorder: Any
+    ) -> None:
+        if self.station is None:
+            return
+        fields = {
+            "trial_id": trial_id,
+            "schedule_index": spec.schedule_index,
+            "schedule_length": length,
+            "method_label": spec.method_label,
+            "environment": environment,
+            "started_at": utcnow(),
+        }
+        self.set("trial", **fields)
+        stop = threading.Event()
+
+        def beat() -> None:
+            last_n, last_t = len(recorder.samples), time.monotonic()
+            while not stop.wait(1.0):
+                n, t = len(recorder.samples), time.monotonic()
+                rate = (n - last_n) / (t - last_t) if t > last_t else None
+                last_n, last_t = n, t
+                try:
+                    self.set("trial", rate_hz=rate, **fields)
+                except Exception:  # the dashboard's view only: never disturbs the trial
+                    pass
+
+        self._stop = stop
+        self._thread = threading.Thread(target=beat, name="station-heartbeat", daemon=True)
+        self._thread.start()
+
+    def end_trial(self) -> None:
+        if self._stop is not None and self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+        self._stop = self._thread = None
 
 
 def _check_simulated_input(code: str, station: Station, runner: str, allowed: bool) -> None:

@@ -399,3 +399,26 @@ def test_the_report_boxplots_bracket_exactly_the_significant_holm_pairs(
         assert ids == want, metric
         seen_any |= bool(want)
     assert seen_any  # the synthetic effects make some pair significant
+
+
+def test_study_analyze_sets_every_figure_s_width(small_db: str, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from study.cli import app
+
+    out = tmp_path / "double"
+    done = CliRunner().invoke(
+        app,
+        ["analyze", "--db", small_db, "--out", str(out), "--figure-width", "double",
+         "--no-progress"],
+    )  # fmt: skip
+    assert done.exit_code == 0, done.output
+    boxplots = sorted(out.glob("boxplot_*.png"))
+    assert boxplots
+    for png in [*boxplots, *out.glob("trajectories_*.png")]:
+        with Image.open(png) as image:
+            assert image.size[0] == round(7.16 * 300), png.name
+    refused = CliRunner().invoke(
+        app, ["analyze", "--db", small_db, "--out", str(tmp_path / "x"), "--figure-width", "wide"]
+    )
+    assert refused.exit_code == 2

@@ -34,7 +34,9 @@ def test_synthetic_database_passes_the_platforms_schema_check(small_db: str) -> 
             for name in Base.metadata.tables
         }
     assert version == str(SCHEMA_VERSION)
-    assert all(n > 0 for n in counts.values()), counts
+    empty = {"responses", "response_items", "stations"}  # no questionnaires, no station
+    assert all(n > 0 for name, n in counts.items() if name not in empty), counts
+    assert all(counts[name] == 0 for name in empty), counts
     assert counts["studies"] == counts["protocols"] == 1
 
 

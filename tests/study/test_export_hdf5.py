@@ -34,7 +34,7 @@ from study.cli import app
 from study.config.protocol import load_protocol
 from study.record import export_hdf5
 from study.record.export import export_database, export_file_names
-from study.record.schema import SAMPLE_COLUMN_NAMES
+from study.record.schema import SAMPLE_COLUMN_NAMES, SCHEMA_VERSION
 from study.runtime.scripted import ScriptedRunner
 from study.runtime.session import init_study
 from tests.study.conftest import PAPER_PROTOCOL, run_scheduled
@@ -115,7 +115,7 @@ def test_the_layout_and_every_value_match_the_database(study, exported) -> None:
             "max_yaw_rate_rad_s": 1.0,
         }
         assert list(data.attrs["action_columns"]) == ["cmd_vx", "cmd_vy", "cmd_wz"]
-        assert data.attrs["schema_version"] == 3
+        assert data.attrs["schema_version"] == SCHEMA_VERSION == 4
         widest = max(len(spec["objects"]) for spec in trials["spec"])
         for name, t in zip(names, trials.itertuples(), strict=True):
             demo = data[name]

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import shutil
 import signal
 import sqlite3
@@ -705,8 +706,8 @@ def test_tampering_on_postgresql_is_refused_and_found(request) -> None:
         assert verify_database(url).ok
         # with the triggers gone, the changes are found
         with engine.begin() as conn:
-            for name in schema.POSTGRESQL_TRIGGERS:
-                table = name.split("_")[0]
+            for name, sql in schema.POSTGRESQL_TRIGGERS.items():
+                table = re.search(r"\bON (\w+)", sql).group(1)  # type: ignore[union-attr]
                 conn.exec_driver_sql(f"DROP TRIGGER {name} ON {table}")
             conn.exec_driver_sql(
                 f"UPDATE samples SET x_m = x_m + 0.001 WHERE trial_id = {ids['c3']} AND step = 4"
