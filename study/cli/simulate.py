@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
@@ -47,6 +48,15 @@ def dry_run(
         int | None,
         typer.Option("--sets", min=1, help="Sets per participant (default: the protocol's)."),
     ] = None,
+    population: Annotated[
+        Path | None,
+        typer.Option(
+            "--population",
+            dir_okay=False,
+            help="A TOML file whose [simulation.population] table replaces the protocol's"
+            " tables of the traits it names (e.g. what study calibrate writes).",
+        ),
+    ] = None,
     workers: Annotated[
         int, typer.Option("--workers", min=1, help="Participants run in parallel processes.")
     ] = 2,
@@ -70,7 +80,15 @@ def dry_run(
     from study.runtime.dryrun import safety_summary
 
     pf = protocol_or_fail(protocol)
+    traits = None if population is None else _population_or_fail(population)
     output_dir_or_fail(out, "--out")
+    if traits is not None:  # its values are checked as the protocol's, before anything runs
+        from study.runtime.dryrun import protocol_with_overrides
+
+        try:
+            protocol_with_overrides(pf, out, participants, sets, traits)
+        except errors.Error as e:
+            fail(e)
     target = db if db is not None else str(out / "study.db")
     url = open_db_or_fail(target, "write" if _exists(target) else "create")
     busy = _in_use_by(url)
@@ -99,6 +117,7 @@ def dry_run(
                 db=url if db is not None else None,
                 participants=participants,
                 sets=sets,
+                population=traits,
                 workers=workers,
                 allow_unbalanced=allow_unbalanced,
                 analyze=analysis,
@@ -182,3 +201,32 @@ def _dry_run_hint(message: str) -> str:
         "pass --recover to store it as aborted",
         "stop that process (another dry-run or `study run` on this database) and resume",
     )
+
+
+def _population_or_fail(path: Path) -> dict[str, Any]:
+    """The trait tables of a population file (``--population``), or one line and exit 2.
+
+    The file holds ``[simulation.population]`` and nothing else; its values
+    are validated with the rest of the protocol they go into.
+    """
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8").removeprefix("\ufeff"))
+    except FileNotFoundError:
+        fail(errors.ProtocolError(f"{path}: no such population file"))
+    except (OSError, UnicodeDecodeError) as e:
+        fail(errors.ProtocolError(f"{path}: cannot be read: {e}"))
+    except tomllib.TOMLDecodeError as e:
+        fail(errors.ProtocolError(" ".join(f"{path}: TOML syntax: {e}".split())))
+    simulation = data.get("simulation")
+    table = simulation.get("population") if isinstance(simulation, dict) else None
+    others = sorted(set(data) - {"simulation"}) + sorted(
+        f"simulation.{k}" for k in (simulation or {}) if k != "population"
+    )
+    if not isinstance(table, dict) or not table or others:
+        fail(
+            errors.ProtocolError(
+                f"{path}: a population file holds one table, [simulation.population], with a"
+                " table per trait" + (f"; it also holds {', '.join(others)}" if others else "")
+            )
+        )
+    return table

@@ -94,7 +94,7 @@ import threading
 import time
 import tomllib
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 from multiprocessing.process import BaseProcess
@@ -142,8 +142,14 @@ def protocol_with_overrides(
     out_dir: Path,
     participants: int | None = None,
     sets: int | None = None,
+    population: Mapping[str, Any] | None = None,
 ) -> ProtocolFile:
-    """``pf`` with another participant count or number of sets.
+    """``pf`` with another participant count, number of sets, or simulated population.
+
+    ``population`` holds trait tables (`study.participants.traits`, as
+    ``[simulation.population]`` writes them, e.g. from ``study calibrate``):
+    each replaces the protocol's table of that trait; the traits it does not
+    name keep the protocol's.
 
     Without overrides it is ``pf`` itself. With them, the changed protocol
     is recorded as read from ``<out_dir>/protocol.toml`` (the file's values,
@@ -152,18 +158,23 @@ def protocol_with_overrides(
     resuming reads the same file again. The file itself is written by
     `write_overridden_protocol`, once the database has accepted it.
     """
-    if participants is None and sets is None:
+    if participants is None and sets is None and not population:
         return pf
     data = tomllib.loads(pf.toml_text)
     if participants is not None:
         data["design"]["participants"] = participants
     if sets is not None:
         data["design"]["sets"] = sets
-    note = ", ".join(
+    notes = [
         f"design.{k} = {v}"
         for k, v in (("participants", participants), ("sets", sets))
         if v is not None
-    )
+    ]
+    if population:
+        table = data.setdefault("simulation", {}).setdefault("population", {})
+        table.update({k: dict(v) for k, v in population.items()})
+        notes.append(f"simulation.population: {', '.join(sorted(population))}")
+    note = ", ".join(notes)
     target = out_dir / "protocol.toml"
     text = f"# {pf.source_path} with the dry-run's overrides: {note}\n" + tomli_w.dumps(data)
     return parse_protocol_text(text, str(target.resolve()))
@@ -705,6 +716,7 @@ def dry_run(
     db: str | None = None,
     participants: int | None = None,
     sets: int | None = None,
+    population: Mapping[str, Any] | None = None,
     workers: int = 2,
     allow_unbalanced: bool = False,
     analyze: bool = True,
@@ -718,7 +730,9 @@ def dry_run(
     dry-run's study, the dry-run resumes it. The report goes to
     ``<out_dir>/report``, an attempt that cannot be written to
     ``<out_dir>/unsaved_trials``. ``progress(done, total)`` is called as
-    trials complete. Ctrl-C stores the attempts in flight as aborted, says
+    trials complete. ``population`` replaces trait tables of the protocol's
+    simulated population (`protocol_with_overrides`). Ctrl-C stores the
+    attempts in flight as aborted, says
     so through ``echo`` and re-raises KeyboardInterrupt (module docstring).
     ``runner_factory`` makes each participant's runner in its worker
     (`RunnerFactory`; default the simulated participant in PyBullet).
@@ -726,7 +740,7 @@ def dry_run(
     started = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    pf = protocol_with_overrides(protocol, out, participants, sets)
+    pf = protocol_with_overrides(protocol, out, participants, sets, population)
     db_target = db if db is not None else str(out / "study.db")
     url = storage.resolve_url(db_target)
     resumed = has_study(url)

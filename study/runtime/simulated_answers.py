@@ -92,24 +92,36 @@ def _completed(engine: Engine, participant_id: int) -> list[Any]:
         )
 
 
-def _cosine_distances(engine: Engine, trial_ids: Sequence[int]) -> dict[int, float]:
-    """Each trial's mean cosine distance (NaN without input), from its samples."""
+def _cosine_distances(
+    engine: Engine, trial_ids: Sequence[int], cache: dict[int, float] | None = None
+) -> dict[int, float]:
+    """Each trial's mean cosine distance (NaN without input), from its samples.
+
+    ``cache`` keeps what was computed (a completed trial's samples never change).
+    """
     s = samples_table.c
     out: dict[int, float] = {}
+    cache = {} if cache is None else cache
     with engine.connect() as conn:
         for trial_id in trial_ids:
+            if trial_id in cache:
+                out[trial_id] = cache[trial_id]
+                continue
             rows = conn.execute(
                 select(s.user_vx, s.user_vy, s.cmd_vx, s.cmd_vy).where(s.trial_id == trial_id)
             ).all()
             values = np.array(rows, dtype=float).reshape(-1, 4)
-            out[trial_id] = mean_cosine_distance(values[:, :2], values[:, 2:])
+            out[trial_id] = cache[trial_id] = mean_cosine_distance(values[:, :2], values[:, 2:])
     return out
 
 
 def _summaries(
-    engine: Engine, trials: Sequence[Any], reference_duration_s: float | None
+    engine: Engine,
+    trials: Sequence[Any],
+    reference_duration_s: float | None,
+    cache: dict[int, float] | None = None,
 ) -> list[TrialSummary]:
-    cosine = _cosine_distances(engine, [int(t.id) for t in trials])
+    cosine = _cosine_distances(engine, [int(t.id) for t in trials], cache)
     return [
         TrialSummary(
             duration_s=None if t.duration_s is None else float(t.duration_s),
@@ -145,22 +157,28 @@ def _in_scope(t: Any, occasion: Occasion) -> bool:
     return True
 
 
-def occasion_summaries(engine: Engine, participant: str, occasion: Occasion) -> list[TrialSummary]:
+def occasion_summaries(
+    engine: Engine, participant: str, occasion: Occasion, cache: dict[int, float] | None = None
+) -> list[TrialSummary]:
     """The `TrialSummary` of each completed trial a questionnaire on ``occasion`` is about."""
     trials = _completed(engine, _participant_id(engine, participant))
     reference = _reference_duration(trials, occasion.schedule_index)
     mine = [t for t in trials if not t.practice and _in_scope(t, occasion)]
-    return _summaries(engine, mine, reference)
+    return _summaries(engine, mine, reference, cache)
 
 
 def mode_summaries(
-    engine: Engine, participant: str, occasion: Occasion, labels: Sequence[str]
+    engine: Engine,
+    participant: str,
+    occasion: Occasion,
+    labels: Sequence[str],
+    cache: dict[int, float] | None = None,
 ) -> dict[str, list[TrialSummary]]:
     """Each label's `TrialSummary` list in the occasion's scope, in the order of ``labels``."""
     trials = _completed(engine, _participant_id(engine, participant))
     reference = _reference_duration(trials, occasion.schedule_index)
     mine = [t for t in trials if not t.practice and _in_scope(t, occasion)]
-    summaries = _summaries(engine, mine, reference)
+    summaries = _summaries(engine, mine, reference, cache)
     by_label: dict[str, list[TrialSummary]] = {label: [] for label in labels}
     for t, summary in zip(mine, summaries, strict=True):
         if t.method_label in by_label:
@@ -191,6 +209,8 @@ class SimulatedAsker:
     ) -> None:
         self.engine = engine
         self.model = AnswerModel(traits, params or AnswerModelParams())
+        #: each trial's mean cosine distance once computed (by trial id)
+        self._cosine: dict[int, float] = {}
         self.seed = [int(seed)] if isinstance(seed, int) else [int(s) for s in seed]
         if any(s < 0 for s in self.seed):
             raise QuestionnaireError(f"seed must be >= 0, got {self.seed}")
@@ -200,7 +220,9 @@ class SimulatedAsker:
         instrument = item.instrument
         rng = np.random.default_rng(occasion_seed(self.seed, instrument.id, item.occasion.key))
         if instrument.kind == "ranking":
-            modes = mode_summaries(self.engine, item.participant, item.occasion, item.labels)
+            modes = mode_summaries(
+                self.engine, item.participant, item.occasion, item.labels, self._cosine
+            )
             return self.model.answer_ranking(modes, rng)
-        trials = occasion_summaries(self.engine, item.participant, item.occasion)
+        trials = occasion_summaries(self.engine, item.participant, item.occasion, self._cosine)
         return self.model.answer_scale(instrument.id, item_specs(instrument), trials, rng)

@@ -516,7 +516,16 @@ def test_interrupted_killed_and_resumed_dry_run_stores_the_same_samples(
         start_new_session=True,
     )
     try:
-        wait_for("8 trials completed", lambda: completed(db) >= 8, timeout_s=300, proc=proc)
+        # with a trial in flight (between trials a worker may be answering questionnaires)
+        wait_for(
+            "8 trials completed and one running",
+            lambda: (
+                completed(db) >= 8
+                and bool(peek(db, "SELECT 1 FROM trials WHERE status = 'running'"))
+            ),
+            timeout_s=300,
+            proc=proc,
+        )
         os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:
