@@ -13,6 +13,7 @@ from rich.table import Table
 
 from study import errors
 from study.cli.common import (
+    EXIT_BAD_INPUT,
     EXIT_INTERRUPTED,
     DbOption,
     command_line,
@@ -28,6 +29,8 @@ app = typer.Typer()
 #: ``study run --device`` (`study.runtime.teleop.DEVICES`)
 Device = Literal["joystick", "keyboard", "scripted"]
 Answers = Literal["terminal", "browser", "none"]
+#: a station's name (``--station``): part of its page's address, /station/NAME
+STATION_NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}"
 
 
 def _window_size(text: str) -> tuple[int, int]:
@@ -185,6 +188,12 @@ def run(
     def tell(message: str) -> None:
         terminal.print(message, markup=False)
 
+    if station is not None and not re.fullmatch(STATION_NAME, station):
+        fail(
+            f"--station {station!r}: a station's name is 1-64 letters, digits, '.', '_' or"
+            " '-', starting with a letter or digit (it is part of the page's address)",
+            EXIT_BAD_INPUT,
+        )
     try:
         validate_participant_code(participant)
         if runner == "pybullet" and (device or "joystick") != "scripted":
@@ -232,7 +241,7 @@ def run(
             markup=False,
         )
 
-    station_name = station or socket.gethostname()
+    station_name = station or socket.gethostname()[:64]
     if answers is None:  # scripted input leaves them due (the summary counts them)
         answers = "none" if runner == "scripted" or device == "scripted" else "terminal"
     asker = _asker(answers, url, station_name, serve_url, tell)

@@ -409,3 +409,17 @@ def test_the_heartbeat_writes_the_loop_rate(study) -> None:
     assert row["state"] == "trial" and row["trial_id"] == 7 and row["environment"] == "E1"
     assert 30 < row["rate_hz"] < 130  # about 100 Hz on a loaded machine
     engine.dispose()
+
+
+@pytest.mark.parametrize("name", ["a/b", "", "-x", "x" * 65, "lab 1"])
+def test_a_station_name_that_cannot_be_an_address_is_refused(tmp_path: Path, name: str) -> None:
+    from typer.testing import CliRunner
+
+    from study.cli import app
+
+    done = CliRunner().invoke(
+        app, ["run", "--participant", "P01", "--db", str(tmp_path / "x.db"), "--station", name]
+    )
+    assert done.exit_code == 2, done.output
+    assert done.output.strip().splitlines()[-1].startswith(f"error: --station {name!r}:")
+    assert not (tmp_path / "x.db").exists()
