@@ -84,6 +84,11 @@ def wait_for(
     pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
 
 
+def running_attempts(db: Path) -> list[tuple[Any, ...]]:
+    """The attempts marked running now (none while every worker is between trials)."""
+    return peek(db, "SELECT id FROM trials WHERE status = 'running'") or []
+
+
 def completed(db: Path) -> int:
     got = peek(db, "SELECT COUNT(*) FROM trials WHERE status = 'completed'")
     return 0 if got is None else int(got[0][0])
@@ -519,10 +524,7 @@ def test_interrupted_killed_and_resumed_dry_run_stores_the_same_samples(
         # with a trial in flight (between trials a worker may be answering questionnaires)
         wait_for(
             "8 trials completed and one running",
-            lambda: (
-                completed(db) >= 8
-                and bool(peek(db, "SELECT 1 FROM trials WHERE status = 'running'"))
-            ),
+            lambda: completed(db) >= 8 and bool(running_attempts(db)),
             timeout_s=300,
             proc=proc,
         )
@@ -555,7 +557,12 @@ def test_interrupted_killed_and_resumed_dry_run_stores_the_same_samples(
     )
     try:
         before = completed(db)
-        wait_for("5 more trials", lambda: completed(db) >= before + 5, timeout_s=300, proc=proc)
+        wait_for(
+            "5 more trials and one running",
+            lambda: completed(db) >= before + 5 and bool(running_attempts(db)),
+            timeout_s=300,
+            proc=proc,
+        )
         workers = workers_of(proc.pid)
         proc.kill()
         proc.wait(timeout=30)
