@@ -346,10 +346,5 @@ def run_questionnaires(
     asker: Asker,
     on_asked: Callable[[Due, Stored], None] | None = None,
 ) -> int:
-    """Ask what is due until nothing is (`ask_due`); the number answered."""
-    count = 0
-    while True:
-        n = ask_due(engine, pf, participant, asker, on_asked)
-        count += n
-        if n == 0 or not due(engine, pf, participant):
-            return count
+    """Ask what is due now (`ask_due`; answering makes nothing new due); the number answered."""
+    return ask_due(engine, pf, participant, asker, on_asked)
