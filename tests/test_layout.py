@@ -422,7 +422,9 @@ ALLOWED: dict[str, Rule] = {
     "study.protocols": Rule(),
     "study.devices": Rule(("ngsc", "study.errors", "study.strict")),
     "study.sim": Rule(("ngsc", "study.errors", "study.strict")),
-    "study.participants": Rule(("ngsc", "study.devices", "study.errors")),
+    "study.participants": Rule(
+        ("ngsc", "study.devices", "study.errors", "study.sim.camera", "study.sim.ik")
+    ),
     "study.record": Rule(("ngsc", "study.errors")),
     "study.config": Rule(
         (

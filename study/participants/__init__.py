@@ -6,5 +6,8 @@
 - `script`: `ParticipantScript`, the participant as a scripted input device.
 
 May import: `ngsc.geometry` and `ngsc.types` (a participant knows nothing
-of the robot's side), `study.devices`, `study.errors`. Nothing else.
+of the robot's side), `study.devices`, `study.errors`, and of `study.sim`
+only `study.sim.camera` and `study.sim.ik` (the participant's camera and
+where it puts the table: how close the pole looks on the screen). Nothing
+else.
 """

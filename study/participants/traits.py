@@ -40,6 +40,13 @@ _TRAIT_RANGES: dict[str, tuple[float, float]] = {
     "yaw_rate_rad_s": (0.01, 10.0),
     "yaw_tolerance_rad": (0.01, math.pi / 2),
     "slowdown_radius_m": (0.001, 0.5),
+    "wander_sd_rad": (0.0, 1.0),
+    "border_following_probability": (0.0, 1.0),
+    "approach_spread_rad": (0.0, math.pi / 2),
+    "overshoot_fraction": (0.0, 1.0),
+    "assistance_response": (0.0, 5.0),
+    "goal_fight_gain": (0.0, 5.0),
+    "camera_caution": (0.0, 1.0),
 }
 
 
@@ -79,6 +86,22 @@ class ParticipantTraits:
     yaw_tolerance_rad: float
     #: distance to the goal within which it slows down
     slowdown_radius_m: float
+    # The behaviours below are off at 0, their defaults here: a participant
+    # without them behaves as one of before they were modelled.
+    #: stationary sd of the slow wander of its heading away from the final approach
+    wander_sd_rad: float = 0.0
+    #: probability, per goal, that it takes the way along the workspace's edge
+    border_following_probability: float = 0.0
+    #: sd of the angle by which its final approach turns from the straight one, per goal
+    approach_spread_rad: float = 0.0
+    #: how late it brakes: as if the goal were this fraction of its slowdown radius further on
+    overshoot_fraction: float = 0.0
+    #: how much harder it pushes when the gripper goes another way than it wants
+    assistance_response: float = 0.0
+    #: how much more it corrects a sideways drag toward another object or away from its goal
+    goal_fight_gain: float = 0.0
+    #: fraction by which it slows down when the pole looks close on the screen
+    camera_caution: float = 0.0
 
     def __post_init__(self) -> None:
         for name, (lo, hi) in _TRAIT_RANGES.items():
@@ -225,6 +248,41 @@ class PopulationSpec:
     # Final approaches slow down over the last few centimetres (the
     # deceleration phase of aimed movements, Fitts-like).
     slowdown_radius_m: TraitDistribution = _d(0.06, 0.02, 0.02, 0.12)
+    # Paths vary from one movement to the next in directions that do not
+    # matter for the goal: people leave them uncorrected (the minimal
+    # intervention principle, Todorov & Jordan 2002), and the paper's DC and
+    # OA paths "exhibit divergent paths" (Section VIII). A heading that
+    # wanders by ~10-30 degrees over a second is the guess; up to 0.5 rad.
+    wander_sd_rad: TraitDistribution = _d(0.2, 0.1, 0.0, 0.5)
+    # "Trajectories include dragging along the workspace boundary" (the
+    # paper, Section VIII): some goals are reached along the table's edge,
+    # which guides the hand. A quarter of them is a guess; at most 0.7.
+    border_following_probability: TraitDistribution = _d(0.25, 0.15, 0.0, 0.7)
+    # "... or approaching the place position from various directions"
+    # (Section VIII): the final approach turns away from the straight one by
+    # ~20 degrees (sd) is the guess; up to ~45 degrees for some.
+    approach_spread_rad: TraitDistribution = _d(0.35, 0.15, 0.0, 0.8)
+    # Aimed movements often overshoot and end in a corrective submovement
+    # (Meyer et al. 1988; Elliott et al. 2001: a fast primary movement and a
+    # slower correction). Braking as if the goal were a quarter of the
+    # slowdown radius further on is the guess; up to 0.7.
+    overshoot_fraction: TraitDistribution = _d(0.25, 0.15, 0.0, 0.7)
+    # Users push against assistance that goes another way: the paper's LB
+    # users "fight against the assistance" (Section VIII), as Dragan &
+    # Srinivasa 2013 report of wrong predictions. Gain 1 (effort rises by
+    # the rate of the effort loop where the motion is at right angles to the
+    # intention) is the guess; 0 for some, up to 2.5.
+    assistance_response: TraitDistribution = _d(1.0, 0.5, 0.0, 2.5)
+    # "When the prediction is wrong with high confidence, the user must give
+    # an exaggerated opposing command to fight off the autonomous robot
+    # actions" (Section VIII; Dragan & Srinivasa 2013): a drag toward another
+    # object is corrected about twice as hard as any drift (a guess), up to 4x.
+    goal_fight_gain: TraitDistribution = _d(1.0, 0.5, 0.0, 3.0)
+    # People slow down near obstacles (speed-accuracy trade-off of steering
+    # between constraints, Accot & Zhai 1997), and in a perspective view a
+    # gap along the line of sight looks smaller than one across it. Up to
+    # 40 % slower where the pole looks touching is the guess; up to 80 %.
+    camera_caution: TraitDistribution = _d(0.4, 0.2, 0.0, 0.8)
 
     def __post_init__(self) -> None:
         for name, (lo, hi) in _TRAIT_RANGES.items():

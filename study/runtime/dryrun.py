@@ -217,8 +217,9 @@ def make_simulated_runner(pf: ProtocolFile, code: str) -> Any:
     """The headless PyBullet runner whose input is simulated participant ``code``.
 
     Each trial gets a fresh `SimulatedParticipant` seeded by
-    `trial_noise_seed`; nothing of one trial's participant carries over
-    to the next.
+    `trial_noise_seed`, seeing the trial's camera (the protocol's
+    ``[display]``); nothing of one trial's participant carries over to the
+    next.
     """
     from study.participants.behaviour import SimulatedParticipant
     from study.participants.script import ParticipantScript
@@ -228,7 +229,9 @@ def make_simulated_runner(pf: ProtocolFile, code: str) -> Any:
 
     def script(spec: Any) -> ParticipantScript:
         rng = np.random.default_rng(trial_noise_seed(pf, code, spec.schedule_index))
-        person = SimulatedParticipant(traits, rng, spec.control_rate_hz, spec.rules.workspace)
+        person = SimulatedParticipant(
+            traits, rng, spec.control_rate_hz, spec.rules.workspace, camera=spec.camera
+        )
         return ParticipantScript(person, spec.joystick)
 
     return make_runner(

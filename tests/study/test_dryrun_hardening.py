@@ -156,6 +156,7 @@ def test_a_rerun_of_a_trial_gets_the_seed_of_its_first_attempt() -> None:
             control_rate_hz=pf.protocol.timing.control_rate_hz,
             rules=pf.task_rules,
             joystick=pf.protocol.joystick,
+            camera=pf.protocol.display,
         )
         script = runner.script_factory(spec)
         return list(script.participant.rng.random(4))

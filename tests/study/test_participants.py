@@ -203,6 +203,21 @@ def participant(traits: ParticipantTraits, seed: int) -> SimulatedParticipant:
     return SimulatedParticipant(traits, np.random.default_rng(seed), RATE_HZ)
 
 
+#: the behaviours that bend its path or change how hard it pushes (wander, the
+#: table's edge, the approach direction, overshoot, the responses to a drag,
+#: caution near the pole; `tests.study.test_behaviours`) switched off: for
+#: tests that judge a turn or a correction against the straight way
+BASE_MODEL = {
+    "wander_sd_rad": 0.0,
+    "border_following_probability": 0.0,
+    "approach_spread_rad": 0.0,
+    "overshoot_fraction": 0.0,
+    "assistance_response": 0.0,
+    "goal_fight_gain": 0.0,
+    "camera_caution": 0.0,
+}
+
+
 def typical_traits(**changes: float) -> ParticipantTraits:
     """The population means, with ``changes``."""
     pop = PopulationSpec()
@@ -234,9 +249,10 @@ def test_completes_the_study_environments_in_plausible_time(population_runs) -> 
     lo, hi = PLAUSIBLE_DURATION_S
     assert sum(lo <= d <= hi for d in durations) >= 0.9 * len(durations)
     for r in trials:
-        # The gripper never left the table, and the stick never asked for
-        # more than the joystick can give.
-        assert np.all((r.xy > 0.0) & (r.xy < 0.5))
+        # The gripper stayed on the table (some drag along its edge, where
+        # the loop holds it), and the stick never asked for more than the
+        # joystick can give.
+        assert np.all((r.xy >= 0.0) & (r.xy <= 0.5))
         assert np.all(np.hypot(*r.user[:, :2].T) <= JOYSTICK.max_speed_m_s + 1e-12)
         assert np.all(np.abs(r.user[:, 2]) <= JOYSTICK.max_yaw_rate_rad_s + 1e-12)
 
@@ -370,7 +386,7 @@ def test_same_seed_same_trial_other_seed_other_trial() -> None:
 
 def test_a_scene_change_shows_only_after_the_reaction_delay() -> None:
     env = ngsc.STUDY_ENVIRONMENTS["E1"]
-    traits = typical_traits(reaction_delay_s=0.3, start_hesitation_s=0.5)
+    traits = typical_traits(reaction_delay_s=0.3, start_hesitation_s=0.5, **BASE_MODEL)
     change_s = 3.0
     base = run_trial(participant(traits, 3), env, timeout_s=6.0)
     moved = run_trial(
@@ -408,7 +424,9 @@ def test_pushes_against_a_drift_and_still_gets_there() -> None:
     traits = PopulationSpec().sample_many(6, np.random.default_rng(8))
     for i, tr in enumerate(traits):
         tr = dataclasses.replace(
-            tr, course_correction_gain_per_s=max(tr.course_correction_gain_per_s, 2.0)
+            tr,
+            course_correction_gain_per_s=max(tr.course_correction_gain_per_s, 2.0),
+            **BASE_MODEL,
         )
         results = {}
         for label, gain in (("corrects", tr.course_correction_gain_per_s), ("does not", 0.0)):

@@ -96,7 +96,7 @@ def test_a_plugin_method_and_its_table_reach_the_controller(paper_text, with_plu
     assert json.loads(defaults.canonical_json)["controllers"]["potential_field"]["repulsion"] == 1.5
     assert defaults.hash != pf.hash
     # the built-in protocol's hash does not change with a plugin installed
-    assert parse_protocol_text(paper_text, "p.toml").hash.startswith("039198b92be4")
+    assert parse_protocol_text(paper_text, "p.toml").hash.startswith("35233dfc878f")
 
 
 @pytest.mark.parametrize(

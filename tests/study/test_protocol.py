@@ -127,7 +127,7 @@ BAD_FILES = [
     ("axes collide", "wz = { axis = 2", "wz = { axis = 1", "joystick: vy and wz both use axis 1"),
     ("ngsc range", "n_samples = 48", "n_samples = 2", "controllers.fisher.n_samples"),
     ("belief method", 'method = "distance"', 'method = "bayes"', "controllers.beliefs.method"),
-    ("bad version", 'version = "1.3.0"', 'version = "one"', "version"),
+    ("bad version", 'version = "1.4.0"', 'version = "one"', "version"),
     ("speed law", 'speed_law = "metric"', 'speed_law = "fast"', "controllers.natural_gradient"),
     ("sampling", 'sampling = "polar"', 'sampling = "sobol"', "controllers.fisher.sampling"),
     ("augment mode", 'augment_mode = "points"', 'augment_mode = "x"', "controllers.fisher"),
@@ -351,7 +351,7 @@ BAD_FILES = [
         "seed = 18446744073709551616",
         f"seed: {_IN} [0, 9223372036854775807]",
     ),
-    ("version of 40 digits", 'version = "1.3.0"', f'version = "1.{"2" * 40}"', "version"),
+    ("version of 40 digits", 'version = "1.4.0"', f'version = "1.{"2" * 40}"', "version"),
     (
         "nested 40 deep",
         "seed = 2020",
@@ -486,14 +486,29 @@ def test_a_utf8_bom_is_accepted_and_dropped(paper, paper_text, tmp_path) -> None
 
 def test_the_paper_protocol_keeps_its_hash(paper) -> None:
     # the bounds validate values and change none: the hash every study stored stays
-    assert paper.hash.startswith("039198b92be4")
+    assert paper.hash.startswith("35233dfc878f")
+
+
+def _without_new_behaviours(paper_text: str) -> str:
+    """The text as 1.3.0 had it: the population without the traits 1.4.0 added."""
+    start = paper_text.index("# What people do beyond the shortest way (1.4.0)")
+    end = paper_text.index("[questionnaires]")
+    old = paper_text[:start] + paper_text[end:]
+    return old.replace('version = "1.4.0"', 'version = "1.3.0"')
+
+
+def test_protocol_1_3_0_keeps_its_hash(paper_text) -> None:
+    # 1.3.0 listed only the traits it knew: written so, it hashes as it did then
+    old = _without_new_behaviours(paper_text)
+    assert parse_protocol_text(old, "ngsc_2020.toml").hash.startswith("039198b92be4")
 
 
 def test_protocol_1_2_0_keeps_its_hash(paper_text) -> None:
     # 1.2.0 had no questionnaires: a protocol without the table hashes as it did then
-    start = paper_text.index("[questionnaires]")
-    end = paper_text.index("# The practice environment")
-    old = paper_text[:start] + paper_text[end:]
+    old = _without_new_behaviours(paper_text)
+    start = old.index("[questionnaires]")
+    end = old.index("# The practice environment")
+    old = old[:start] + old[end:]
     old = old.replace('version = "1.3.0"', 'version = "1.2.0"')
     assert parse_protocol_text(old, "ngsc_2020.toml").hash.startswith("202ffdca62cf")
 

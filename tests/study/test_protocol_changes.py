@@ -82,14 +82,14 @@ def test_the_lists_of_what_may_change(paper, paper_text) -> None:
     stick = changed(
         ('device_name = "Extreme 3D"', 'device_name = "Thrustmaster"'),
         ("wz = { axis = 2, invert = true }", "wz = { axis = 3, invert = false }"),
-        ('version = "1.3.0"', 'version = "1.3.1"'),
+        ('version = "1.4.0"', 'version = "1.4.1"'),
     )
     assert check_protocol_change(paper, stick) == []
     assert allowed_protocol_changes(paper, stick) == [
         "joystick.device_name: 'Extreme 3D' -> 'Thrustmaster'",
         "joystick.wz.axis: 2 -> 3",
         "joystick.wz.invert: True -> False",
-        "version: '1.3.0' -> '1.3.1'",
+        "version: '1.4.0' -> '1.4.1'",
     ]
     # what a deflection of the stick means is not the hardware: it may not change
     scale = changed(("max_speed_m_s = 0.1", "max_speed_m_s = 0.2"))
@@ -197,7 +197,7 @@ def test_an_allowed_change_takes_effect_in_the_next_trial_and_is_recorded(
 
     result = _run(db, "P01", "--accept-protocol-change", runner="slow")
     assert result.exit_code == 0, result.output
-    assert f"P01 now runs under protocol ngsc_2020 1.3.0 (hash {new.short_hash})" in result.stderr
+    assert f"P01 now runs under protocol ngsc_2020 1.4.0 (hash {new.short_hash})" in result.stderr
     assert "changed: timing.trial_timeout_s: 60.0 -> 2.0" in result.stderr
     # the runner got the new timeout, and the trial ended by it
     assert [s.timeout_s for s in specs] == [60.0, 2.0]
