@@ -14,6 +14,8 @@ Subpackages, each importing only those above it in this list (and `ngsc`;
 - `study.design`: the counterbalanced schedule;
 - `study.runtime`: the trial runner interface, the trial loop, the PyBullet
   runner, sessions and the dry-run;
+- `study.calibration`: ``study calibrate``, the simulated participants'
+  population fitted to a pilot or a published Table I;
 - `study.web`: ``study serve``, the participants' questionnaire pages and the
   experimenter's live dashboard;
 - `study.cli`: the ``study`` command, one Typer app per group.

@@ -158,3 +158,7 @@ class QuestionnaireError(Error, ValueError):
 
 class ServeError(Error, ValueError):
     """``study serve`` cannot start as asked (a public address without a token, a bad port)."""
+
+
+class CalibrationError(Error, ValueError):
+    """A calibration that cannot run (too few pilot trials, no DC, a bad Table I file)."""

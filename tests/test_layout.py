@@ -438,6 +438,7 @@ ALLOWED: dict[str, Rule] = {
     ),
     "study.design": Rule(("study.config", "study.errors")),
     "study.runtime": Rule(("study", "ngsc", "analysis"), deny=("study.cli", "study.web")),
+    "study.calibration": Rule(("study", "ngsc", "analysis"), deny=("study.cli", "study.web")),
     "study.web": Rule(
         (
             "ngsc",

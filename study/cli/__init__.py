@@ -6,6 +6,7 @@
 - `simulate`: ``dry-run``;
 - `sweep_cmd`: ``sweep``, ``sweep-report`` (simulated cohorts over a grid, on Dask);
 - `power_cmd`: ``power`` (power curves and the preregistration's sample size);
+- `calibrate_cmd`: ``calibrate`` (simulated participants fitted to a pilot or a Table I);
 - `replay_cmd`: ``replay`` (a stored trial as a video from the participant's camera);
 - `methods_cmd`: ``methods`` (the control methods installed, built-in and plugins);
 - `serve_cmd`: ``serve`` (the questionnaire pages and the live dashboard, `study.web`);
@@ -91,6 +92,7 @@ app.add_typer(station.app)
 app.add_typer(__import__("study.cli.storage_cmd", fromlist=["app"]).app)  # verify, recover-unsaved
 app.add_typer(__import__("study.cli.sweep_cmd", fromlist=["app"]).app)  # sweep, sweep-report
 app.add_typer(__import__("study.cli.power_cmd", fromlist=["app"]).app)  # power
+app.add_typer(__import__("study.cli.calibrate_cmd", fromlist=["app"]).app)  # calibrate
 app.add_typer(__import__("study.cli.replay_cmd", fromlist=["app"]).app)  # replay
 app.add_typer(__import__("study.cli.methods_cmd", fromlist=["app"]).app)  # methods
 app.add_typer(__import__("study.cli.serve_cmd", fromlist=["app"]).app)  # serve

@@ -22,7 +22,6 @@ Example::
 from __future__ import annotations
 
 import tomllib
-from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -289,32 +288,11 @@ def _set(data: dict[str, Any], dotted: str, value: Any) -> None:
 
 def _stored_design(url: str) -> StudyDesign:
     """The design of the protocol most of the database's participants were scheduled under."""
-    import sqlalchemy as sa
+    from study.runtime.session import stored_protocol
 
-    from study import errors
-    from study.config.protocol import parse_protocol_text
-
-    engine = sa.create_engine(url)
-    try:
-        meta = sa.MetaData()
-        meta.reflect(engine, only=lambda name, _: name in ("protocols", "participants"))
-        if "protocols" not in meta.tables or "participants" not in meta.tables:
-            rows: list[Any] = []
-            hashes: Counter[str] = Counter()
-        else:
-            t, p = meta.tables["protocols"], meta.tables["participants"]
-            with engine.connect() as conn:
-                rows = list(conn.execute(sa.select(t.c.hash, t.c.toml_text, t.c.source_path)))
-                hashes = Counter(str(h) for (h,) in conn.execute(sa.select(p.c.protocol_hash)))
-    finally:
-        engine.dispose()
-    rows.sort(key=lambda r: hashes.get(str(r[0]), 0), reverse=True)
-    for _hash, text, source in rows:
-        try:
-            pf = parse_protocol_text(str(text), str(source), "the database's stored protocol")
-        except errors.Error:
-            continue
-        return design_of(pf, f"stored in the database (read from {source})")
+    pf = stored_protocol(url)
+    if pf is not None:
+        return design_of(pf, f"stored in the database (read from {pf.source_path})")
     fail(
         "the database stores no protocol that can be read (a synthetic database has a"
         " placeholder); give the planned study's --protocol FILE",

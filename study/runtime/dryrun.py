@@ -516,7 +516,7 @@ class _Workers:
             name=f"dry-run worker {len(self.pids) + 1}",
             daemon=True,
         )
-        with _one_thread_per_worker(), _sigint_ignored():
+        with one_thread_per_worker(), _sigint_ignored():
             process.start()
         child.close()
         assert process.pid is not None
@@ -839,7 +839,7 @@ _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS
 
 
 @contextlib.contextmanager
-def _one_thread_per_worker() -> Iterator[None]:
+def one_thread_per_worker() -> Iterator[None]:
     """Start workers with single-threaded BLAS and OpenMP.
 
     Each worker's matrices are tiny; with a thread pool per library per

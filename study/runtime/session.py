@@ -60,6 +60,7 @@ from sqlalchemy.orm import Session
 from study.config.protocol import CHANGEABLE_FIELDS, ProtocolFile, differences, protocol_changes
 from study.design.schedule import Schedule, build_schedule
 from study.errors import (
+    Error,
     ParticipantIdError,
     ProtocolChangeRefusedError,
     ProtocolMismatchError,
@@ -1013,3 +1014,36 @@ def study_status(db: str | os.PathLike[str]) -> StudyStatus:
             )
     finally:
         engine.dispose()
+
+
+def stored_protocol(url: str) -> ProtocolFile | None:
+    """The stored protocol most of the database's participants were scheduled under.
+
+    None when the database stores none that can be read (an older or a
+    synthetic database).
+    """
+    from collections import Counter
+
+    import sqlalchemy as sa
+
+    from study.config.protocol import parse_protocol_text
+
+    engine = sa.create_engine(url)
+    try:
+        meta = sa.MetaData()
+        meta.reflect(engine, only=lambda name, _: name in ("protocols", "participants"))
+        if "protocols" not in meta.tables or "participants" not in meta.tables:
+            return None
+        t, p = meta.tables["protocols"], meta.tables["participants"]
+        with engine.connect() as conn:
+            rows = list(conn.execute(sa.select(t.c.hash, t.c.toml_text, t.c.source_path)))
+            hashes = Counter(str(h) for (h,) in conn.execute(sa.select(p.c.protocol_hash)))
+    finally:
+        engine.dispose()
+    rows.sort(key=lambda r: hashes.get(str(r[0]), 0), reverse=True)
+    for _hash, text, source in rows:
+        try:
+            return parse_protocol_text(str(text), str(source), "the database's stored protocol")
+        except Error:
+            continue
+    return None

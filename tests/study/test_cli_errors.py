@@ -813,7 +813,7 @@ def test_every_option_a_message_suggests_exists() -> None:
     for folder in ("study", "analysis"):
         for path in sorted((REPO / folder).rglob("*.py")):
             text = path.read_text(encoding="utf-8")
-            for flag in re.findall(r"(?<![\w-])(--[a-z][a-z-]*[a-z])", text):
+            for flag in re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*[a-z0-9])", text):
                 assert flag in known | foreign, f"{path.relative_to(REPO)} names {flag}"
 
 

@@ -1,0 +1,277 @@
+"""study calibrate's pieces: statistics of known paths, the emulator, Table I files, refusals."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from ngsc import STUDY_ENVIRONMENTS
+from ngsc.geometry import TABLE_WORKSPACE
+from study.calibration.calibrate import MIN_DC_TRIALS, read_table_one
+from study.calibration.fit import (
+    Box,
+    Statistic,
+    _features,
+    fit_emulator,
+    fit_participant,
+    fit_pilot_population,
+)
+from study.calibration.statistics import STATISTICS, TrialRecord, trial_statistics
+from study.errors import CalibrationError
+from study.participants.traits import PopulationSpec
+
+REPO = Path(__file__).resolve().parents[2]
+cli = CliRunner()
+
+
+def study_cli(*args: str):
+    from study.cli import app
+
+    return cli.invoke(app, list(args))
+
+
+ENV = STUDY_ENVIRONMENTS["E1"]
+
+
+def _record(points: np.ndarray, dt: float = 1 / 30, events=(), user=None) -> TrialRecord:
+    n = len(points)
+    t = np.arange(n) * dt
+    v = np.vstack([np.diff(points, axis=0) / dt, [0.0, 0.0]])
+    return TrialRecord(
+        participant="P01",
+        method="DC",
+        environment="E1",
+        duration_s=float(t[-1]),
+        t_s=t,
+        x_m=points[:, 0].copy(),
+        y_m=points[:, 1].copy(),
+        user_xy=v if user is None else user,
+        cmd_xy=v,
+        events=tuple(events),
+    )
+
+
+def _line(a, b, speed=0.05, dt=1 / 30):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = max(int(np.linalg.norm(b - a) / (speed * dt)), 2)
+    return a + (b - a) * np.linspace(0, 1, n)[:, None]
+
+
+def test_statistics_of_a_straight_path_with_a_grasp_and_overshoot() -> None:
+    target = ENV.objects[ENV.target_index]
+    start = np.array([ENV.start.x_m, ENV.start.y_m])
+    goal = np.array([target.x_m, target.y_m])
+    u = (goal - start) / np.linalg.norm(goal - start)
+    # Straight to 2 cm past the object, back onto it, then a grasp there.
+    past = goal + 0.02 * u
+    path = np.vstack([_line(start, past), _line(past, goal)[1:]])
+    n = len(path)
+    t_grasp = (n - 1) / 30
+    events = [(0.0, "first_input", ""), (t_grasp, "grasp", '{"object": 0, "target": true}')]
+    s = trial_statistics(_record(path, events=events), ENV, TABLE_WORKSPACE, 0.1)
+    assert set(s) == set(STATISTICS)
+    length = np.linalg.norm(past - start) + 0.02
+    assert s["travel_cm"] == pytest.approx(100 * length, rel=1e-3)
+    assert s["overshoot_cm"] == pytest.approx(2.0, abs=0.05)
+    assert s["approach_deg"] == pytest.approx(0.0, abs=0.5)
+    assert s["cruise_cm_s"] == pytest.approx(5.0, rel=0.02)
+    assert s["grasp_s"] == pytest.approx(t_grasp)
+    assert s["start_s"] == 0.0
+    assert s["pause_pct"] == pytest.approx(0.0, abs=1.0)
+    assert s["failed_triggers"] == 0
+    obstacle = ENV.obstacle
+    d = np.hypot(path[:, 0] - obstacle.x_m, path[:, 1] - obstacle.y_m) - obstacle.radius_m
+    assert s["proximity_cm"] == pytest.approx(100 * d.min())
+
+
+def test_border_time_pauses_and_a_side_approach() -> None:
+    target = ENV.objects[ENV.target_index]
+    start = np.array([ENV.start.x_m, ENV.start.y_m])
+    goal = np.array([target.x_m, target.y_m])
+    # To the table's edge (x = 0.005), along it, then in to the object from the side.
+    edge_a = np.array([0.005, start[1]])
+    edge_b = np.array([0.005, goal[1]])
+    still = np.repeat(edge_a[None, :], 30, axis=0)
+    path = np.vstack([_line(start, edge_a), still, _line(edge_a, edge_b), _line(edge_b, goal)])
+    t_grasp = (len(path) - 1) / 30
+    events = [(0.0, "first_input", ""), (t_grasp, "grasp", '{"target": true}')]
+    s = trial_statistics(_record(path, events=events), ENV, TABLE_WORKSPACE, 0.1)
+    straight = trial_statistics(
+        _record(_line(start, goal), events=[(0.0, "first_input", ""), (1.0, "grasp", "{}")]),
+        ENV,
+        TABLE_WORKSPACE,
+        0.1,
+    )
+    assert s["border_pct"] > 20 > straight["border_pct"]
+    assert s["pause_pct"] > 5
+    assert s["approach_deg"] > 20
+    assert s["travel_cm"] > straight["travel_cm"]
+
+
+def test_failed_triggers_count_empty_pulls_and_releases_off_the_place() -> None:
+    path = _line([0.25, 0.05], [0.25, 0.2])
+    events = [
+        (0.0, "first_input", ""),
+        (0.5, "note", "trigger with no object within 2 cm (nearest 3.1 cm)"),
+        (1.0, "note", 'grasp refused, yaw not aligned {"object": 0}'),
+        (1.5, "release", '{"object": 0, "success": false}'),
+    ]
+    s = trial_statistics(_record(path, events=events), ENV, TABLE_WORKSPACE, 0.1)
+    assert s["failed_triggers"] == 3
+    assert math.isnan(s["grasp_s"])
+
+
+def test_the_emulator_and_the_participant_fit_recover_a_known_map() -> None:
+    # A made-up task: three statistics, smooth in two traits, with noise.
+    base = PopulationSpec()
+    box = Box.of(base, ["preferred_speed_m_s", "obstacle_margin_m"])
+    rng = np.random.default_rng(3)
+    u = rng.random((200, 2))
+
+    def truth(uu):
+        x = np.atleast_2d(uu)
+        return np.column_stack(
+            [3 + 2 * x[:, 0], 1 + x[:, 1] + 0.5 * x[:, 0] ** 2, x[:, 0] * x[:, 1]]
+        )
+
+    y = truth(u) + rng.normal(0, 0.05, (200, 3))
+    stats = [
+        Statistic("DC", "duration_s"),
+        Statistic("DC", "travel_cm"),
+        Statistic("DC", "pause_pct"),
+    ]
+    emulator = fit_emulator(box, stats, u, y, 4)
+    assert np.all(emulator.r2 > 0.9)
+    assert emulator.scale == pytest.approx([0.05] * 3, rel=0.3)
+    fits = []
+    for k, true_u in enumerate([(0.2, 0.7), (0.8, 0.3), (0.5, 0.5)]):
+        observed = truth(np.array(true_u))[0]
+        fit = fit_participant(emulator, observed, np.full(3, 12.0), f"P{k}", k)
+        assert box.to_unit(fit.values) == pytest.approx(true_u, abs=0.05)
+        assert np.all(fit.se > 0)
+        fits.append(fit)
+    # The population from the moments of a cohort of 40 drawn around a known mean.
+    true_mean = np.array([0.06, 0.03])  # speed (m/s), margin (m)
+    true_sd = np.array([0.006, 0.006])
+    people = true_mean + true_sd * rng.standard_normal((40, 2))
+    observed = truth(box.to_unit(people)) + rng.normal(0, 0.05 * np.sqrt(4 / 12), (40, 3))
+    fit = fit_pilot_population(emulator, base, observed, np.full((40, 3), 12.0), seed=0)
+    got = np.array([fit.population.preferred_speed_m_s.mean, fit.population.obstacle_margin_m.mean])
+    assert got == pytest.approx(people.mean(axis=0), rel=0.05)
+    assert fit.population.reaction_delay_s == base.reaction_delay_s  # not fitted, untouched
+    assert len(fit.predicted) == 3
+
+
+def test_features_are_the_full_quadratic() -> None:
+    f = _features(np.array([[0.5, 0.5, 0.5]]))
+    assert f.shape == (1, 1 + 3 + 6)
+    assert f[0, 0] == 1 and np.all(f[0, 1:] == 0)
+
+
+def test_the_paper_table_one_file_reads_back() -> None:
+    row = read_table_one(REPO / "protocols" / "ngsc_2020_table1.csv", "DC")
+    assert row.participants == 16
+    assert row.values == {
+        "duration_s": (14.1, 3.5),
+        "travel_cm": (163.0, 26.2),
+        "proximity_cm": (5.5, 1.8),
+    }
+
+
+@pytest.mark.parametrize(
+    ("text", "method", "message"),
+    [
+        ("method,duration_s_mean\nDC,1\n", "NG", "no row for method 'NG' (rows: DC)"),
+        ("method,duration_s_mean,duration_s_sd\nDC,1,x\n", "DC", "needs numbers"),
+        (
+            "method,duration_s_mean,duration_s_sd,travel_cm_mean,travel_cm_sd,proximity_cm_mean,"
+            "proximity_cm_sd\nDC,1,1,1,1,1,0\n",
+            "DC",
+            "SD > 0",
+        ),
+        (
+            "method,duration_s_mean,duration_s_sd,travel_cm_mean,travel_cm_sd,proximity_cm_mean,"
+            "proximity_cm_sd\nDC,1,1,1,1,1,1\n",
+            "DC",
+            "give --participants",
+        ),
+    ],
+)
+def test_a_bad_table_one_file_is_one_line(
+    tmp_path: Path, text: str, method: str, message: str
+) -> None:
+    path = tmp_path / "t.csv"
+    path.write_text(text)
+    with pytest.raises(CalibrationError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        read_table_one(path, method)
+
+
+def test_calibrate_refuses_a_pilot_without_enough_trials(tmp_path: Path) -> None:
+    # One participant, one set: 4 completed DC trials, fewer than a fit needs.
+    out = tmp_path / "dry"
+    result = study_cli(
+        "dry-run",
+        "--participants",
+        "4",
+        "--sets",
+        "1",
+        "--out",
+        str(out),
+        "--no-analysis",
+        "--workers",
+        "1",
+        "--allow-unbalanced",
+    )
+    assert result.exit_code == 0, result.output
+    result = study_cli(
+        "calibrate", "--db", str(out / "study.db"), "--out", str(tmp_path / "p.toml")
+    )
+    assert result.exit_code == 2
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1, result.output
+    assert f"needs at least {MIN_DC_TRIALS} per participant" in lines[0]
+    assert "16 completed direct-control trials from 4 participant(s), 0 of them" in lines[0]
+    assert not (tmp_path / "p.toml").exists()
+
+
+def test_calibrate_needs_one_source(tmp_path: Path) -> None:
+    result = study_cli("calibrate", "--out", str(tmp_path / "p.toml"))
+    assert result.exit_code == 2
+    assert "give one of --db" in result.output
+
+
+def test_population_file_is_what_dry_run_reads(tmp_path: Path) -> None:
+    from study.calibration.calibrate import Calibration, Check
+    from study.calibration.fit import Emulator
+    from study.calibration.report import population_toml
+
+    base = PopulationSpec()
+    box = Box.of(base, ["preferred_speed_m_s"])
+    emulator = Emulator(box, [], np.zeros((3, 0)), np.zeros(0), np.zeros(0), 4)
+    cal = Calibration(
+        source="pilot.db",
+        population=base,
+        fitted=("preferred_speed_m_s",),
+        methods=["DC"],
+        emulators=[emulator],
+        check=Check([]),
+    )
+    text = population_toml(cal)
+    table = tomllib.loads(text)["simulation"]["population"]
+    assert PopulationSpec.from_mapping(table) == base
+    assert "preferred_speed_m_s = {" in text and "# fitted" in text
+
+
+def test_a_failed_trial_has_no_statistics() -> None:
+    # Table I leaves timeouts out of its metrics; calibration does the same, both sides
+    path = _line([0.25, 0.05], [0.25, 0.2])
+    record = _record(path, events=[(0.0, "first_input", "")])
+    failed = TrialRecord(**{**record.__dict__, "success": False})
+    s = trial_statistics(failed, ENV, TABLE_WORKSPACE, 0.1)
+    assert all(math.isnan(v) for v in s.values())
+    assert not math.isnan(trial_statistics(record, ENV, TABLE_WORKSPACE, 0.1)["travel_cm"])

@@ -1,0 +1,219 @@
+"""Parameter recovery: a cohort simulated from a known population, calibrated, gives it back.
+
+For two known populations that differ from the defaults (one slow and
+careful, one fast and wandering), a 16-participant cohort runs the paper's
+study with ``study dry-run --population``; ``study calibrate --db`` on its
+database from direct control alone must give back each fitted trait's
+population mean within its `TOLERANCE` (a share of its true value or of the
+width of its range), its calibrated cohort's Table I (mean over
+participants) within one between-participant SD of the original cohort's,
+and fitted traits that differ between the two populations as the known
+ones do. From every method (one population), the traits of assistance are
+only asked to move from the base population's toward the known ones: their
+recovery within a tolerance is not achieved yet.
+"""
+
+from __future__ import annotations
+
+import csv
+import tomllib
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from study.calibration.fit import ASSIST_TRAITS, DC_TRAITS
+from study.participants.traits import PopulationSpec
+
+cli = CliRunner()
+#: the protocol calibration simulates with: its population (the defaults), not the known one,
+#: gives the traits' ranges and the traits not fitted
+PAPER = Path(__file__).resolve().parents[2] / "protocols" / "ngsc_2020.toml"
+
+#: the tolerance on each fitted trait's recovered population mean: ("relative", share of
+#: the true mean) or ("box", share of the width of the trait's range in the default
+#: population). What a 16-participant pilot can tell is limited by its trials' noise.
+#: Speed and hesitation show in every trial: within 15 % of their value. The others
+#: within what development runs of this method gave at worst, rounded up (the worst error
+#: seen, as a share of the range, in brackets): margin 15 % (10), border following 20 %
+#: (14), approach spread and caution 25 % (19, 16), wandering 35 % (28), overshoot 40 %
+#: (33); the responses to assistance 25 %. `test_recovered_traits_tell_the_populations_apart`
+#: asks the harder question the loose ones leave open: does the fit move each trait the way
+#: the populations differ?
+TOLERANCE: dict[str, tuple[str, float]] = {
+    "preferred_speed_m_s": ("relative", 0.15),
+    "start_hesitation_s": ("relative", 0.15),
+    "obstacle_margin_m": ("box", 0.15),
+    "wander_sd_rad": ("box", 0.35),
+    "border_following_probability": ("box", 0.20),
+    "approach_spread_rad": ("box", 0.25),
+    "overshoot_fraction": ("box", 0.40),
+    "camera_caution": ("box", 0.25),
+    "assistance_response": ("box", 0.25),
+    "goal_fight_gain": ("box", 0.25),
+}
+
+KNOWN = {
+    "slow_careful": {
+        "preferred_speed_m_s": (0.045, 0.006),
+        "start_hesitation_s": (1.2, 0.2),
+        "obstacle_margin_m": (0.05, 0.006),
+        "wander_sd_rad": (0.1, 0.04),
+        "border_following_probability": (0.1, 0.05),
+        "approach_spread_rad": (0.2, 0.06),
+        "overshoot_fraction": (0.1, 0.05),
+        "camera_caution": (0.6, 0.08),
+        "assistance_response": (0.5, 0.15),
+        "goal_fight_gain": (0.5, 0.2),
+    },
+    "fast_wandering": {
+        "preferred_speed_m_s": (0.075, 0.008),
+        "start_hesitation_s": (0.6, 0.1),
+        "obstacle_margin_m": (0.02, 0.005),
+        "wander_sd_rad": (0.35, 0.05),
+        "border_following_probability": (0.45, 0.08),
+        "approach_spread_rad": (0.5, 0.08),
+        "overshoot_fraction": (0.45, 0.08),
+        "camera_caution": (0.2, 0.06),
+        "assistance_response": (1.8, 0.3),
+        "goal_fight_gain": (2.0, 0.4),
+    },
+}
+
+
+def _population_file(path: Path, known: dict[str, tuple[float, float]]) -> None:
+    base = PopulationSpec()
+    lines = ["[simulation.population]"]
+    for name, (mean, sd) in known.items():
+        d = getattr(base, name)
+        lines.append(
+            f"{name} = {{ mean = {mean}, sd = {sd}, min = {d.min}, max = {d.max},"
+            f' distribution = "{d.distribution}" }}'
+        )
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def _run(*args: str) -> None:
+    from study.cli import app
+
+    result = cli.invoke(app, list(args))
+    assert result.exit_code == 0, result.output
+
+
+def _cohort(name: str, folder: Path) -> Path:
+    """A 16-participant cohort of the paper's study from the known population ``name``."""
+    _population_file(folder / "known.toml", KNOWN[name])
+    _run(
+        "dry-run", "--protocol", str(PAPER), "--population", str(folder / "known.toml"),
+        "--participants", "16", "--out", str(folder / "cohort"), "--no-analysis",
+    )  # fmt: skip
+    return folder / "cohort" / "study.db"
+
+
+def _calibrate(db: Path, out: Path, *methods: str) -> dict[str, dict[str, float]]:
+    """``study calibrate`` of ``db`` (only ``methods`` if given), its population's tables."""
+    only = ["--methods", ",".join(methods)] if methods else []
+    _run(
+        "calibrate", "--db", str(db), "--out", str(out), *only, "--protocol", str(PAPER),
+        "--check-participants", "16",
+    )  # fmt: skip
+    population: dict[str, dict[str, float]] = tomllib.loads(out.read_text())["simulation"][
+        "population"
+    ]
+    return population
+
+
+def _far(name: str, fitted: dict[str, dict[str, float]], traits: tuple[str, ...]) -> list[str]:
+    """The traits whose recovered mean is outside its tolerance, one line each."""
+    base = PopulationSpec()
+    problems = []
+    for trait in traits:
+        true_mean, _ = KNOWN[name][trait]
+        got = fitted[trait]["mean"]
+        d = getattr(base, trait)
+        kind, share = TOLERANCE[trait]
+        allowed = share * (true_mean if kind == "relative" else d.max - d.min)
+        if abs(got - true_mean) > allowed:
+            problems.append(
+                f"{name} {trait}: {got:.4g} vs {true_mean:.4g} (allowed ±{allowed:.3g})"
+            )
+    return problems
+
+
+def _table_one_off(name: str, population: Path) -> list[str]:
+    """Table I statistics of the calibrated cohort more than one SD from the original's."""
+    off = []
+    for row in csv.DictReader(population.with_suffix(".csv").open()):
+        _method, stat = row["statistic"].split(".", 1)
+        if stat not in ("duration_s", "travel_cm", "proximity_cm", "cosine_e2"):
+            continue
+        pilot, sim, sd = (float(row[k]) for k in ("pilot_mean", "simulated_mean", "pilot_sd"))
+        if abs(sim - pilot) > sd:
+            off.append(f"{name} {row['statistic']}: {sim:.2f} vs {pilot:.2f} ± {sd:.2f}")
+    return off
+
+
+@pytest.fixture(scope="module")
+def from_direct_control(tmp_path_factory) -> dict[str, tuple[dict[str, dict[str, float]], Path]]:
+    """Each known population's cohort calibrated from its direct-control trials alone."""
+    out = {}
+    for name in sorted(KNOWN):
+        folder = tmp_path_factory.mktemp(name)
+        db = _cohort(name, folder)
+        out[name] = (_calibrate(db, folder / "dc.toml", "DC"), folder / "dc.toml")
+    return out
+
+
+@pytest.mark.slow
+def test_recovery_from_direct_control_alone(from_direct_control) -> None:
+    problems = []
+    for name, (fitted, path) in from_direct_control.items():
+        problems += _far(name, fitted, DC_TRAITS) + _table_one_off(name, path)
+    assert not problems, problems
+
+
+@pytest.mark.slow
+def test_recovered_traits_tell_the_populations_apart(from_direct_control) -> None:
+    # every fitted trait moves the way the two known populations differ, by at least a
+    # third of their difference
+    fast, slow = from_direct_control["fast_wandering"][0], from_direct_control["slow_careful"][0]
+    wrong = []
+    for trait in DC_TRAITS:
+        true = KNOWN["fast_wandering"][trait][0] - KNOWN["slow_careful"][trait][0]
+        got = fast[trait]["mean"] - slow[trait]["mean"]
+        if got * true <= 0 or abs(got) < abs(true) / 3:
+            wrong.append(f"{trait}: fitted difference {got:.4g}, true {true:.4g}")
+    assert not wrong, wrong
+
+
+def _every_method_problems(
+    fitted: dict[str, dict[str, float]], direct: dict[str, dict[str, float]]
+) -> list[str]:
+    """What an every-method fit of fast_wandering gets wrong (see the test)."""
+    problems = [
+        f"{t}: {fitted[t]['mean']:.4g} from every method, {direct[t]['mean']:.4g} from DC"
+        for t in DC_TRAITS
+        if fitted[t]["mean"] != direct[t]["mean"]
+    ]
+    base = PopulationSpec()
+    for trait in ASSIST_TRAITS:
+        true_mean, default = KNOWN["fast_wandering"][trait][0], getattr(base, trait).mean
+        got = fitted[trait]["mean"]
+        if (got - default) * (true_mean - default) <= 0:
+            problems.append(f"{trait}: {got:.4g}, not on the side of {true_mean} from {default}")
+    return problems
+
+
+@pytest.mark.slow
+def test_recovery_from_every_method(from_direct_control) -> None:
+    # One population: every assisted trial of the fit costs what NG's do. The traits
+    # without assistance come from the DC trials alone, whatever else the pilot ran, so
+    # they are the DC-only fit's. The two traits of assistance are NOT recovered within a
+    # tolerance (in the recorded run 1.14 for 1.8 and 1.16 for 2.0: benchmarks/RESULTS.md);
+    # what is asserted is that the fit moves each from the base population's mean toward
+    # the known one.
+    direct, path = from_direct_control["fast_wandering"]
+    db = path.parent / "cohort" / "study.db"
+    fitted = _calibrate(db, path.parent / "all.toml")
+    problems = _every_method_problems(fitted, direct)
+    assert not problems, problems
