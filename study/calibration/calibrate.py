@@ -31,6 +31,7 @@ from study.calibration.fit import (
     ParticipantFit,
     Statistic,
     TableRow,
+    assistance_statistics,
     build_emulator,
     design_points,
     emulator_bias,
@@ -165,8 +166,7 @@ def _compare(
             "simulated_sd": float(b.std(ddof=1)) if len(b) > 1 else math.nan,
             "simulated_n": len(b),
         }
-        if str(stat) in r2:
-            row["emulator_r2"] = r2[str(stat)]
+        row["emulator_r2"] = r2.get(str(stat), math.nan)
         rows.append(row)
         points += [("pilot", p, str(stat), float(v)) for p, v in zip(pp, pm[:, k], strict=True)]
         points += [("simulated", p, str(stat), float(v)) for p, v in zip(sp, sm[:, k], strict=True)]
@@ -229,24 +229,30 @@ def calibrate_pilot(
     # Stage 1, direct control: the traits that do not involve assistance, from DC trials.
     dc_cols = [k for k, st in enumerate(statistics) if st.method == DIRECT]
     stage = _Stage(pf, environments, points, seed, workers, progress)
+    dc_statistics = [statistics[k] for k in dc_cols]
     population, dc_emulator = stage.fit(
-        base, [DIRECT], DC_TRAITS, observed[:, dc_cols], counts[:, dc_cols], rounds=2
-    )
-    emulators = [dc_emulator]
-    # Stage 2, assistance: its two traits from the other methods' trials, the
-    # direct-control traits drawn from the population stage 1 found.
+        base, [DIRECT], DC_TRAITS, dc_statistics, observed[:, dc_cols], counts[:, dc_cols],
+        rounds=2,
+    )  # fmt: skip
+    stages = [(dc_emulator, observed[:, dc_cols], counts[:, dc_cols])]
+    # Stage 2, assistance: its two traits from the other methods' trials, each
+    # paired against the same participant's direct control, the DC traits drawn
+    # from the population stage 1 found.
     assisted = [m for m in ran if m != DIRECT]
     if assisted:
-        cols = [k for k, st in enumerate(statistics) if st.method != DIRECT]
+        paired = assistance_statistics(assisted)
+        _, observed_a, counts_a = participant_means(rows, paired)
         # one correction, a smaller cohort: every assisted trial costs what NG's do
         stage.corrections, stage.correction_participants = 1, _CORRECTION_PARTICIPANTS // 2
         population, assist_emulator = stage.fit(
-            population, assisted, ASSIST_TRAITS, observed[:, cols], counts[:, cols], rounds=1
-        )
-        emulators.append(assist_emulator)
+            population, [DIRECT, *assisted], ASSIST_TRAITS, paired, observed_a, counts_a,
+            rounds=1,
+        )  # fmt: skip
+        stages.append((assist_emulator, observed_a, counts_a))
+    emulators = [e for e, _, _ in stages]
     # Each participant, against the emulators of the last round (reported only).
     fits = [
-        _participant_fit(emulators, statistics, observed[i], counts[i], code, seed + i)
+        _participant_fit([(e, o[i], c[i]) for e, o, c in stages], code, seed + i)
         for i, code in enumerate(codes)
     ]
 
@@ -290,6 +296,7 @@ class _Stage:
         base: PopulationSpec,
         methods: Sequence[str],
         names: Sequence[str],
+        statistics: Sequence[Statistic],
         observed: np.ndarray,
         counts: np.ndarray,
         *,
@@ -322,6 +329,7 @@ class _Stage:
                 seed=self.seed + 1000 * self.rounds_run,
                 workers=self.workers,
                 progress=self.progress(label, n),
+                statistics=statistics,
             )
             self.trials += n
             fit = fit_pilot_population(
@@ -364,19 +372,12 @@ def base_with(
 
 
 def _participant_fit(
-    emulators: Sequence[Emulator],
-    statistics: Sequence[Statistic],
-    observed: np.ndarray,
-    counts: np.ndarray,
-    code: str,
-    seed: int,
+    stages: Sequence[tuple[Emulator, np.ndarray, np.ndarray]], code: str, seed: int
 ) -> ParticipantFit:
-    """One participant's traits, each stage's traits from that stage's emulator."""
-    index = {str(st): k for k, st in enumerate(statistics)}
+    """One participant's traits, each stage's from its emulator and that participant's moments."""
     values, se, cost = [], [], 0.0
-    for emulator in emulators:
-        cols = [index[str(st)] for st in emulator.statistics]
-        f = fit_participant(emulator, observed[cols], counts[cols], code, seed)
+    for emulator, observed, counts in stages:
+        f = fit_participant(emulator, observed, counts, code, seed)
         values.append(f.values)
         se.append(f.se)
         cost += f.cost

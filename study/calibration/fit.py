@@ -131,13 +131,22 @@ _LOCAL_MIN_WIDTH = 0.3
 
 @dataclass(frozen=True)
 class Statistic:
-    """One matched moment: a statistic of one method's trials."""
+    """One matched moment: a statistic of one method's trials, or a paired difference.
+
+    With ``minus``, each participant's mean under ``method`` minus the same
+    participant's mean under ``minus``: what a participant does differently
+    under assistance, with what it does anyway (its speed, its wandering)
+    cancelled.
+    """
 
     method: str
     name: str
+    minus: str | None = None
 
     def __str__(self) -> str:
-        return f"{self.method}.{self.name}"
+        if self.minus is None:
+            return f"{self.method}.{self.name}"
+        return f"{self.method}-{self.minus}.{self.name}"
 
 
 def statistics_for(methods: Sequence[str]) -> list[Statistic]:
@@ -146,6 +155,20 @@ def statistics_for(methods: Sequence[str]) -> list[Statistic]:
     for method in methods:
         names = DC_STATISTICS if method == DIRECT else ASSIST_STATISTICS
         out.extend(Statistic(method, n) for n in names)
+    return out
+
+
+#: the statistics of an assisted method taken as its difference from direct control
+PAIRED_STATISTICS: tuple[str, ...] = ("duration_s", "travel_cm", "proximity_cm", "push_pct")
+
+
+def assistance_statistics(assisted: Sequence[str]) -> list[Statistic]:
+    """The moments the traits of assistance are fitted to: per assisted method its cosine
+    distance, and its duration, travel, proximity and push paired against direct control."""
+    out: list[Statistic] = []
+    for method in assisted:
+        out.append(Statistic(method, "cosine_e2"))
+        out.extend(Statistic(method, n, DIRECT) for n in PAIRED_STATISTICS)
     return out
 
 
@@ -358,18 +381,19 @@ def make_design(
 def design_statistics(
     design: Design, stats: Sequence[Mapping[str, float]], statistics: Sequence[Statistic]
 ) -> FloatArray:
-    """(points, K): per design point the mean over its environments of each statistic."""
-    n_env = len(design.environments)
-    per_point = len(design.methods) * n_env
-    y = np.full((len(design.participants), len(statistics)), np.nan)
-    for k in range(len(design.participants)):
-        block = stats[k * per_point : (k + 1) * per_point]
-        for s, stat in enumerate(statistics):
-            m = design.methods.index(stat.method)
-            values = [block[m * n_env + e][stat.name] for e in range(n_env)]
-            finite = [v for v in values if math.isfinite(v)]
-            if finite:
-                y[k, s] = float(np.mean(finite))
+    """(points, K): per design point its mean of each statistic, as a participant's."""
+    rows = [
+        {"participant": f"{k:07d}", "method": trial.method, **s}
+        for k, trial, s in zip(
+            (i // (len(design.methods) * len(design.environments)) for i in range(len(stats))),
+            design.trials,
+            stats,
+            strict=True,
+        )
+    ]
+    codes, y, _ = participant_means(rows, statistics)
+    if len(codes) != len(design.participants):
+        raise CalibrationError("a design point played no trial")  # cannot happen: all play
     return y
 
 
@@ -384,11 +408,13 @@ def build_emulator(
     seed: int,
     workers: int,
     progress: Callable[[int], None] | None = None,
+    statistics: Sequence[Statistic] | None = None,
 ) -> Emulator:
-    """Simulate a design over ``box`` and fit the emulator of `statistics_for(methods)`."""
+    """Simulate a design over ``box``; fit the emulator of ``statistics`` (default
+    `statistics_for(methods)`)."""
     design = make_design(base, box, points, methods, environments, seed)
     stats = simulate(pf, design.trials, workers=workers, progress=progress)
-    statistics = statistics_for(methods)
+    statistics = list(statistics) if statistics is not None else statistics_for(methods)
     y = design_statistics(design, stats, statistics)
     return fit_emulator(design.box, statistics, design.u, y, len(environments))
 
@@ -641,20 +667,37 @@ def participant_means(
 ) -> tuple[list[str], FloatArray, FloatArray]:
     """(participants, means (P, K), trial counts (P, K)) from per-trial statistic rows.
 
-    Each row has ``participant``, ``method`` and the statistics' names.
+    Each row has ``participant``, ``method`` and the statistics' names. A
+    paired statistic (``minus``) is the difference of the participant's two
+    means; its count is the smaller of theirs.
     """
     participants = sorted({str(r["participant"]) for r in rows})
     pos = {p: i for i, p in enumerate(participants)}
-    sums = np.zeros((len(participants), len(statistics)))
+    plain = sorted(
+        {(s.method, s.name) for s in statistics}
+        | {(s.minus, s.name) for s in statistics if s.minus is not None}
+    )
+    col = {key: j for j, key in enumerate(plain)}
+    sums = np.zeros((len(participants), len(plain)))
     counts = np.zeros_like(sums)
     for r in rows:
         i = pos[str(r["participant"])]
-        for k, stat in enumerate(statistics):
-            if r["method"] == stat.method:
-                v = float(r[stat.name])
+        for (method, name), j in col.items():
+            if r["method"] == method:
+                v = float(r[name])
                 if math.isfinite(v):
-                    sums[i, k] += v
-                    counts[i, k] += 1
+                    sums[i, j] += v
+                    counts[i, j] += 1
     with np.errstate(invalid="ignore", divide="ignore"):
         means = np.where(counts > 0, sums / np.where(counts > 0, counts, 1), np.nan)
-    return participants, means, counts
+    out_means = np.full((len(participants), len(statistics)), np.nan)
+    out_counts = np.zeros((len(participants), len(statistics)))
+    for k, s in enumerate(statistics):
+        j = col[(s.method, s.name)]
+        if s.minus is None:
+            out_means[:, k], out_counts[:, k] = means[:, j], counts[:, j]
+        else:
+            m = col[(s.minus, s.name)]
+            out_means[:, k] = means[:, j] - means[:, m]
+            out_counts[:, k] = np.minimum(counts[:, j], counts[:, m])
+    return participants, out_means, out_counts

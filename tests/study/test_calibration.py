@@ -275,3 +275,22 @@ def test_a_failed_trial_has_no_statistics() -> None:
     s = trial_statistics(failed, ENV, TABLE_WORKSPACE, 0.1)
     assert all(math.isnan(v) for v in s.values())
     assert not math.isnan(trial_statistics(record, ENV, TABLE_WORKSPACE, 0.1)["travel_cm"])
+
+
+def test_a_paired_statistic_is_each_participants_difference() -> None:
+    from study.calibration.fit import participant_means
+
+    rows = [
+        {"participant": "P01", "method": "DC", "travel_cm": 100.0},
+        {"participant": "P01", "method": "DC", "travel_cm": 110.0},
+        {"participant": "P01", "method": "LB", "travel_cm": 90.0},
+        {"participant": "P02", "method": "DC", "travel_cm": 80.0},
+        {"participant": "P02", "method": "LB", "travel_cm": float("nan")},
+    ]
+    stats = [Statistic("LB", "travel_cm", "DC"), Statistic("DC", "travel_cm")]
+    codes, means, counts = participant_means(rows, stats)
+    assert codes == ["P01", "P02"]
+    assert means[0].tolist() == [90.0 - 105.0, 105.0]
+    assert math.isnan(means[1, 0]) and means[1, 1] == 80.0
+    assert counts.tolist() == [[1, 2], [0, 1]]
+    assert str(stats[0]) == "LB-DC.travel_cm"

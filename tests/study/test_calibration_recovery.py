@@ -8,9 +8,8 @@ population mean within its `TOLERANCE` (a share of its true value or of the
 width of its range), its calibrated cohort's Table I (mean over
 participants) within one between-participant SD of the original cohort's,
 and fitted traits that differ between the two populations as the known
-ones do. From every method (one population), the traits of assistance are
-only asked to move from the base population's toward the known ones: their
-recovery within a tolerance is not achieved yet.
+ones do. From every method (one population), the traits of assistance
+must come back within their tolerance too.
 """
 
 from __future__ import annotations
@@ -195,23 +194,17 @@ def _every_method_problems(
         for t in DC_TRAITS
         if fitted[t]["mean"] != direct[t]["mean"]
     ]
-    base = PopulationSpec()
-    for trait in ASSIST_TRAITS:
-        true_mean, default = KNOWN["fast_wandering"][trait][0], getattr(base, trait).mean
-        got = fitted[trait]["mean"]
-        if (got - default) * (true_mean - default) <= 0:
-            problems.append(f"{trait}: {got:.4g}, not on the side of {true_mean} from {default}")
-    return problems
+    return problems + _far("fast_wandering", fitted, ASSIST_TRAITS)
 
 
 @pytest.mark.slow
 def test_recovery_from_every_method(from_direct_control) -> None:
     # One population: every assisted trial of the fit costs what NG's do. The traits
     # without assistance come from the DC trials alone, whatever else the pilot ran, so
-    # they are the DC-only fit's. The two traits of assistance are NOT recovered within a
-    # tolerance (in the recorded run 1.14 for 1.8 and 1.16 for 2.0: benchmarks/RESULTS.md);
-    # what is asserted is that the fit moves each from the base population's mean toward
-    # the known one.
+    # they are the DC-only fit's; the two traits of assistance come back within their
+    # tolerance. The calibrated cohort's assisted rows of Table I are not asked to be
+    # within one SD: they carry the DC traits' errors (travel under NG and LB, LB's
+    # cosine distance were 1.3-2.6 SD off in the recorded run, benchmarks/RESULTS.md).
     direct, path = from_direct_control["fast_wandering"]
     db = path.parent / "cohort" / "study.db"
     fitted = _calibrate(db, path.parent / "all.toml")
