@@ -512,33 +512,41 @@ def test_interrupted_killed_and_resumed_dry_run_stores_the_same_samples(
     out = tmp_path / "interrupted"
     db = out / "study.db"
 
-    # 1. Ctrl-C at a terminal: SIGINT to the whole process group
-    proc = subprocess.Popen(
-        cli(out),
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    try:
-        # with a trial in flight (between trials a worker may be answering questionnaires)
-        wait_for(
-            "8 trials completed and one running",
-            lambda: completed(db) >= 8 and bool(running_attempts(db)),
-            timeout_s=300,
-            proc=proc,
+    # 1. Ctrl-C at a terminal: SIGINT to the whole process group, with a trial in flight.
+    # A simulated trial takes a fraction of a second, so the signal may still land after
+    # the trial the test saw running has ended and before the next starts: then nothing
+    # was in flight to store, and the interruption is made again (running the command
+    # again resumes) until one catches an attempt in flight.
+    interrupted: list[tuple[Any, ...]] = []
+    for _ in range(5):
+        before = completed(db)
+        proc = subprocess.Popen(
+            cli(out),
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
         )
-        os.killpg(proc.pid, signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    assert proc.returncode == 130, err[-3000:]
-    assert "Traceback" not in err, err[-3000:]
-    assert rows(db, "SELECT COUNT(*) FROM trials WHERE status = 'running'") == [(0,)]
-    interrupted = rows(db, "SELECT reason FROM trials WHERE status = 'aborted'")
+        try:
+            wait_for(
+                "8 trials completed and one running",
+                lambda b=before: completed(db) >= max(8, b + 1) and bool(running_attempts(db)),
+                timeout_s=300,
+                proc=proc,
+            )
+            os.killpg(proc.pid, signal.SIGINT)
+            _, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        assert proc.returncode == 130, err[-3000:]
+        assert "Traceback" not in err, err[-3000:]
+        assert rows(db, "SELECT COUNT(*) FROM trials WHERE status = 'running'") == [(0,)]
+        interrupted = rows(db, "SELECT reason FROM trials WHERE status = 'aborted'")
+        if interrupted:
+            break
     assert interrupted and all(reason == CTRL_C for (reason,) in interrupted), interrupted
     hint = re.search(r"resume with `(study dry-run [^`]*)`", err)
     assert hint, err[-3000:]
