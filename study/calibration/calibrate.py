@@ -234,7 +234,7 @@ def calibrate_pilot(
         base, [DIRECT], DC_TRAITS, dc_statistics, observed[:, dc_cols], counts[:, dc_cols],
         rounds=2,
     )  # fmt: skip
-    stages = [(dc_emulator, observed[:, dc_cols], counts[:, dc_cols])]
+    stages = [(dc_emulator, observed[:, dc_cols])]
     # Stage 2, assistance: its two traits from the other methods' trials, each
     # paired against the same participant's direct control, the DC traits drawn
     # from the population stage 1 found.
@@ -248,11 +248,11 @@ def calibrate_pilot(
             population, [DIRECT, *assisted], ASSIST_TRAITS, paired, observed_a, counts_a,
             rounds=1,
         )  # fmt: skip
-        stages.append((assist_emulator, observed_a, counts_a))
-    emulators = [e for e, _, _ in stages]
+        stages.append((assist_emulator, observed_a))
+    emulators = [e for e, _ in stages]
     # Each participant, against the emulators of the last round (reported only).
     fits = [
-        _participant_fit([(e, o[i], c[i]) for e, o, c in stages], code, seed + i)
+        _participant_fit([(e, o[i]) for e, o in stages], code, seed + i)
         for i, code in enumerate(codes)
     ]
 
@@ -372,12 +372,12 @@ def base_with(
 
 
 def _participant_fit(
-    stages: Sequence[tuple[Emulator, np.ndarray, np.ndarray]], code: str, seed: int
+    stages: Sequence[tuple[Emulator, np.ndarray]], code: str, seed: int
 ) -> ParticipantFit:
-    """One participant's traits, each stage's from its emulator and that participant's moments."""
+    """One participant's traits, each stage's from its emulator and that participant's means."""
     values, se, cost = [], [], 0.0
-    for emulator, observed, counts in stages:
-        f = fit_participant(emulator, observed, counts, code, seed)
+    for emulator, observed in stages:
+        f = fit_participant(emulator, observed, code, seed)
         values.append(f.values)
         se.append(f.se)
         cost += f.cost

@@ -280,13 +280,9 @@ class ParticipantFit:
 
 
 def fit_participant(
-    emulator: Emulator, observed: FloatArray, n_trials: FloatArray, participant: str, seed: int
+    emulator: Emulator, observed: FloatArray, participant: str, seed: int
 ) -> ParticipantFit:
-    """The traits whose emulated statistics are nearest ``observed`` (NaN: not matched).
-
-    ``n_trials`` is the participant's number of trials behind each statistic:
-    a mean of more trials is weighed as the emulator's noise allows.
-    """
+    """The traits whose emulated statistics are nearest ``observed`` (NaN: not matched)."""
     ok = np.isfinite(observed)
     if not ok.any():
         raise CalibrationError(f"participant {participant} has no statistic to fit")

@@ -151,7 +151,7 @@ def test_the_emulator_and_the_participant_fit_recover_a_known_map() -> None:
     fits = []
     for k, true_u in enumerate([(0.2, 0.7), (0.8, 0.3), (0.5, 0.5)]):
         observed = truth(np.array(true_u))[0]
-        fit = fit_participant(emulator, observed, np.full(3, 12.0), f"P{k}", k)
+        fit = fit_participant(emulator, observed, f"P{k}", k)
         assert box.to_unit(fit.values) == pytest.approx(true_u, abs=0.05)
         assert np.all(fit.se > 0)
         fits.append(fit)
