@@ -14,6 +14,7 @@ import csv
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -38,24 +39,38 @@ from study.calibration.fit import (
     fit_participant,
     fit_pilot_population,
     fit_table_one,
+    fitted_distribution,
     local_box,
     n_features,
     participant_means,
     statistics_for,
     traits_for,
+    truncated_draws,
 )
 from study.calibration.simulate import SimTrial, simulate
 from study.calibration.statistics import STATISTICS, pilot_trials, trial_statistics
 from study.config.protocol import ProtocolFile
 from study.errors import CalibrationError
-from study.participants.traits import PopulationSpec
+from study.participants.traits import ParticipantTraits, PopulationSpec, TraitDistribution
 
+#: the paper's Table I (`study analyze`'s table1.csv layout), installed with the protocols
+PAPER_TABLE_ONE = Path(str(resources.files("study.protocols").joinpath("ngsc_2020_table1.csv")))
 #: completed direct-control trials a participant needs to be fitted
 MIN_DC_TRIALS = 8
 #: participants a population's SDs need
 MIN_PARTICIPANTS = 2
 #: participants of each cohort that corrects the emulator's level
 _CORRECTION_PARTICIPANTS = 32
+#: participants of each cohort of the refinement (`refine`), in antithetic pairs
+_REFINE_PARTICIPANTS = 32
+#: ... and of the assistance stage's (each plays every method)
+_ASSIST_REFINE_PARTICIPANTS = 12
+#: a trait's step in the refinement's finite differences, as a share of its range
+_REFINE_STEP = 0.15
+#: Gauss-Newton steps of the refinement
+_REFINE_STEPS = 2
+#: the refinement's correlations between statistics are shrunk this share toward none
+_REFINE_CORR_SHRINK = 0.3
 
 Progress = Callable[[str, int], Callable[[int], None]]
 """``progress(what, total)`` returns the callback that advances a bar by n."""
@@ -95,6 +110,17 @@ class Calibration:
     sd_factor: float | None = None
     design_trials: int = 0
     check_trials: int = 0
+    #: the refinements of the means by simulated cohorts (`refine`), one per stage
+    refinements: list[Refinement] = field(default_factory=list)
+
+
+def _target(observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per statistic, the participants' mean of their means and its standard error."""
+    n = np.sum(np.isfinite(observed), axis=0)
+    with np.errstate(all="ignore"):
+        mean = np.nanmean(observed, axis=0)
+        se = np.nanstd(observed, axis=0, ddof=1) / np.sqrt(n)
+    return np.where(n >= 2, mean, np.nan), np.where(n >= 2, se, np.nan)
 
 
 def _per_trial_rows(pf: ProtocolFile, records: Sequence[Any]) -> list[dict[str, Any]]:
@@ -234,6 +260,15 @@ def calibrate_pilot(
         base, [DIRECT], DC_TRAITS, dc_statistics, observed[:, dc_cols], counts[:, dc_cols],
         rounds=2,
     )  # fmt: skip
+    # The emulator's means refined on simulated cohorts (its slopes are noisy).
+    sets = max(1, round(float(np.median([dc_counts[p] for p in enough])) / len(environments)))
+    population, refinement = refine(
+        pf, population, DC_TRAITS, [DIRECT], environments, dc_statistics,
+        *_target(observed[:, dc_cols]), sets=sets, seed=seed, workers=workers,
+        progress=progress, bounds=Box.of(base, DC_TRAITS),
+    )  # fmt: skip
+    stage.trials += refinement.trials
+    refinements = [refinement]
     stages = [(dc_emulator, observed[:, dc_cols])]
     # Stage 2, assistance: its two traits from the other methods' trials, each
     # paired against the same participant's direct control, the DC traits drawn
@@ -242,12 +277,23 @@ def calibrate_pilot(
     if assisted:
         paired = assistance_statistics(assisted)
         _, observed_a, counts_a = participant_means(rows, paired)
-        # one correction, a smaller cohort: every assisted trial costs what NG's do
-        stage.corrections, stage.correction_participants = 1, _CORRECTION_PARTICIPANTS // 2
+        # The base population's SDs: the SDs of paired statistics are mostly the noise of
+        # two methods' trials and do not tell the traits' spread.
+        stage.fit_sd = False
         population, assist_emulator = stage.fit(
             population, [DIRECT, *assisted], ASSIST_TRAITS, paired, observed_a, counts_a,
             rounds=1,
         )  # fmt: skip
+        # Refined as the DC traits are, with a smaller cohort and one step: every assisted
+        # trial costs what NG's do.
+        population, refinement = refine(
+            pf, population, ASSIST_TRAITS, [DIRECT, *assisted], environments, paired,
+            *_target(observed_a), sets=sets, seed=seed + 1, workers=workers, progress=progress,
+            bounds=Box.of(base, ASSIST_TRAITS), participants=_ASSIST_REFINE_PARTICIPANTS,
+            steps=1,
+        )  # fmt: skip
+        stage.trials += refinement.trials
+        refinements.append(refinement)
         stages.append((assist_emulator, observed_a))
     emulators = [e for e, _ in stages]
     # Each participant, against the emulators of the last round (reported only).
@@ -256,7 +302,6 @@ def calibrate_pilot(
         for i, code in enumerate(codes)
     ]
 
-    sets = max(1, round(float(np.median([dc_counts[p] for p in enough])) / len(environments)))
     check = _check_cohort(pf, population, ran, environments, check_participants, sets, seed)
     stats = simulate(pf, check, workers=workers, progress=progress("check trials", len(check)))
     sim_codes, sim_means, _ = participant_means(_cohort_rows(check, stats), statistics)
@@ -271,6 +316,7 @@ def calibrate_pilot(
         left_out=left_out,
         design_trials=stage.trials,
         check_trials=len(check),
+        refinements=refinements,
     )
 
 
@@ -286,10 +332,13 @@ class _Stage:
     progress: Progress
     trials: int = 0
     rounds_run: int = 0
-    #: simulated cohorts that correct the emulator's level after its last round
-    corrections: int = 2
+    #: simulated cohorts that correct the emulator's level after its last round (none where
+    #: `refine` follows)
+    corrections: int = 0
     #: participants of each such cohort
     correction_participants: int = _CORRECTION_PARTICIPANTS
+    #: whether the moment fits fit an SD factor (else the base population's SDs)
+    fit_sd: bool = True
 
     def fit(
         self,
@@ -333,7 +382,12 @@ class _Stage:
             )
             self.trials += n
             fit = fit_pilot_population(
-                emulator, base_with(population, base, names), observed, counts, seed=self.seed
+                emulator,
+                base_with(population, base, names),
+                observed,
+                counts,
+                seed=self.seed,
+                fit_sd=self.fit_sd,
             )
             population = fit.population
         assert emulator is not None
@@ -359,9 +413,170 @@ class _Stage:
                 counts,
                 seed=self.seed,
                 bias=bias,
+                fit_sd=self.fit_sd,
             )
             population = fit.population
         return population, emulator
+
+
+@dataclass
+class Refinement:
+    """What `refine` did: the means it tried, each one's cost, and the trials it simulated."""
+
+    names: tuple[str, ...]
+    #: (means in trait units, cost) of each point simulated, the start first
+    path: list[tuple[list[float], float]]
+    trials: int
+    #: per trait, the standard error of its mean that the target's noise and the cohort's
+    #: leave (Gauss-Newton: the inverse of the whitened Jacobian's normal matrix), trait units
+    se: list[float] = field(default_factory=list)
+    #: statistics matched (with finite slopes and targets)
+    matched: int = 0
+
+
+def _crn_people(
+    population: PopulationSpec, names: Sequence[str], n: int, seed: int
+) -> tuple[list[ParticipantTraits], np.ndarray]:
+    """``n`` participants (the traits not in ``names`` drawn from ``population``) and the
+    standard normal draws of the ``names`` traits, in antithetic pairs (z and -z)."""
+    rng = np.random.default_rng([seed, 13])
+    people = population.sample_many(n, rng)
+    half = rng.standard_normal(((n + 1) // 2, len(names)))
+    z = np.vstack([half, -half])[:n]
+    return people, z
+
+
+def _crn_value(d: TraitDistribution, mean: float, z: float) -> float:
+    """The trait of standard normal draw ``z`` under ``d`` with mean ``mean`` (see
+    `truncated_draws`)."""
+    return float(truncated_draws(d, np.array(mean), np.array(d.sd), np.array(z)))
+
+
+def refine(
+    pf: ProtocolFile,
+    population: PopulationSpec,
+    names: Sequence[str],
+    methods: Sequence[str],
+    environments: Sequence[str],
+    statistics: Sequence[Statistic],
+    target_mean: np.ndarray,
+    target_se: np.ndarray,
+    *,
+    sets: int,
+    seed: int,
+    workers: int,
+    progress: Progress,
+    bounds: Box,
+    participants: int = _REFINE_PARTICIPANTS,
+    steps: int = _REFINE_STEPS,
+) -> tuple[PopulationSpec, Refinement]:
+    """The population means of ``names`` refined by Gauss-Newton on simulated cohorts.
+
+    The emulator's quadratic gets close but its slopes are noisy (hundreds
+    of design points of four trials each, every other trait varying): the
+    means it fits can sit where the simulation itself gives other moments.
+    Here the moments come from the simulation: a cohort of ``participants``
+    with common random numbers (the same draws of every other trait, the
+    same standard normals behind the fitted traits, in antithetic pairs so
+    their sample mean is the population's, the same trial seeds) is
+    simulated at the means and with each trait stepped by `_REFINE_STEP` of
+    its range; the differences give the Jacobian of the cohort's mean of
+    each statistic; `scipy.optimize.lsq_linear` finds the step, within
+    ``bounds``, that brings the cohort's means to ``target_mean``, each
+    residual in units of its standard error (the target's ``target_se`` and
+    the cohort's own, combined) and whitened by the cohort's correlation
+    between statistics; the cohort is simulated there, and again for
+    `_REFINE_STEPS` steps; the means with the lowest cost are kept. The
+    population's SDs are not changed.
+    """
+    from scipy.optimize import lsq_linear
+
+    names = tuple(names)
+    d = len(names)
+    dists = [getattr(population, n) for n in names]
+    people, z = _crn_people(population, names, participants, seed)
+    trials = 0
+
+    def cohort(mu: np.ndarray) -> list[SimTrial]:
+        trials = []
+        for i, person in enumerate(people):
+            values = {
+                n: _crn_value(dists[j], float(mu[j]), float(z[i, j])) for j, n in enumerate(names)
+            }
+            traits = replace(person, **values)
+            trials += [
+                SimTrial(traits, method, env, (seed, 3000 + i, m, e, k))
+                for m, method in enumerate(methods)
+                for e, env in enumerate(environments)
+                for k in range(sets)
+            ]
+        return trials
+
+    def moments(
+        points: list[np.ndarray], label: str
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per point, the cohort's mean and SD over participants of each statistic, and the
+        participants' means; the points' cohorts run in one batch of trials."""
+        nonlocal trials
+        batches = [cohort(mu) for mu in points]
+        flat = [t for b in batches for t in b]
+        stats = simulate(pf, flat, workers=workers, progress=progress(label, len(flat)))
+        out, at = [], 0
+        for b in batches:
+            _, means, _ = participant_means(_cohort_rows(b, stats[at : at + len(b)]), statistics)
+            at += len(b)
+            with np.errstate(all="ignore"):
+                out.append((np.nanmean(means, axis=0), np.nanstd(means, axis=0, ddof=1), means))
+        trials += len(flat)
+        return out
+
+    lo, hi = bounds.lo, bounds.hi
+    width = hi - lo
+    mu = np.array([dd.mean for dd in dists], dtype=float)
+    mu = np.clip(mu, lo, hi)
+    step = _REFINE_STEP * width * np.where(mu > (lo + hi) / 2, -1.0, 1.0)
+    points = [mu] + [mu + step[j] * np.eye(d)[j] for j in range(d)]
+    results = moments(points, f"refinement trials ({', '.join(methods)}, slopes)")
+    m0, s0, per0 = results[0]
+    jac = np.column_stack([(results[j + 1][0] - m0) / step[j] for j in range(d)])
+    ok = np.isfinite(target_mean) & np.isfinite(target_se) & np.isfinite(m0) & np.isfinite(s0)
+    ok &= np.all(np.isfinite(jac), axis=1)
+    se = np.sqrt(target_se[ok] ** 2 + s0[ok] ** 2 / participants)
+    corr = np.eye(int(ok.sum()))
+    rows = per0[:, ok]
+    rows = rows[np.all(np.isfinite(rows), axis=1)]
+    if len(rows) > 2:
+        with np.errstate(all="ignore"):
+            c = np.corrcoef(rows, rowvar=False)
+        c = np.where(np.isfinite(c), c, 0.0)
+        corr = (1.0 - _REFINE_CORR_SHRINK) * c + _REFINE_CORR_SHRINK * corr
+        np.fill_diagonal(corr, 1.0)
+    whiten = np.linalg.inv(np.linalg.cholesky(corr)) / se[None, :]
+
+    def cost(m: np.ndarray) -> float:
+        r = whiten @ (m[ok] - target_mean[ok])
+        return float(r @ r)
+
+    path = [(mu.tolist(), cost(m0))]
+    best_mu, best_cost, m = mu, path[0][1], m0
+    a = whiten @ jac[ok]
+    se_mu = np.sqrt(np.clip(np.diag(np.linalg.pinv(a.T @ a)), 0.0, None))
+    for k in range(steps):
+        b = whiten @ (target_mean[ok] - m[ok])
+        res = lsq_linear(a, b, bounds=(lo - best_mu, hi - best_mu))
+        mu_new = np.clip(best_mu + res.x, lo, hi)
+        label = f"refinement trials ({', '.join(methods)}, step {k + 1} of {steps})"
+        m_new = moments([mu_new], label)[0][0]
+        c_new = cost(m_new)
+        path.append((mu_new.tolist(), c_new))
+        if c_new < best_cost:
+            best_mu, best_cost, m = mu_new, c_new, m_new
+    changes = {
+        n: fitted_distribution(n, dists[j], float(best_mu[j]), dists[j].sd)
+        for j, n in enumerate(names)
+    }
+    refinement = Refinement(names, path, trials, se_mu.tolist(), int(ok.sum()))
+    return replace(population, **changes), refinement
 
 
 def base_with(
@@ -484,22 +699,19 @@ def calibrate_table_one(
         stage.trials += n
         fit = refit()
         population = fit.population
-    # The emulator's level corrected by simulated cohorts, as for a pilot (`_Stage.fit`).
-    for c in range(stage.corrections):
-        cohort = _check_cohort(
-            pf, population, [row.method], environments, _CORRECTION_PARTICIPANTS, sets, seed + 7
-        )
-        label = f"correction trials ({c + 1} of {stage.corrections})"
-        stats = simulate(pf, cohort, workers=workers, progress=progress(label, len(cohort)))
-        stage.trials += len(cohort)
-        _, simulated, _ = participant_means(_cohort_rows(cohort, stats), emulator.statistics)
-        fit = refit(emulator_bias(fit.moments, simulated, len(emulator.statistics)))
-        population = fit.population
-    check = _check_cohort(
-        pf, fit.population, [row.method], environments, row.participants, sets, seed
-    )
-    stats = simulate(pf, check, workers=workers, progress=progress("check trials", len(check)))
+    # The emulator's means refined on simulated cohorts, as for a pilot.
     statistics = [Statistic(row.method, n) for n in TABLE1_STATISTICS]
+    target_mean = np.array([row.values[n][0] for n in TABLE1_STATISTICS])
+    target_se = np.array(
+        [row.values[n][1] / math.sqrt(row.participants) for n in TABLE1_STATISTICS]
+    )
+    population, refinement = refine(
+        pf, population, names, [row.method], environments, statistics, target_mean, target_se,
+        sets=sets, seed=seed, workers=workers, progress=progress, bounds=Box.of(base, names),
+    )  # fmt: skip
+    stage.trials += refinement.trials
+    check = _check_cohort(pf, population, [row.method], environments, row.participants, sets, seed)
+    stats = simulate(pf, check, workers=workers, progress=progress("check trials", len(check)))
     sim_codes, sim_means, _ = participant_means(_cohort_rows(check, stats), statistics)
     rows = []
     for k, stat in enumerate(statistics):
@@ -526,7 +738,7 @@ def calibrate_table_one(
     ]
     return Calibration(
         source=source,
-        population=fit.population,
+        population=population,
         fitted=names,
         methods=[row.method],
         emulators=[emulator],
@@ -535,6 +747,7 @@ def calibrate_table_one(
         sd_factor=fit.sd_factor,
         design_trials=stage.trials,
         check_trials=len(check),
+        refinements=[refinement],
     )
 
 

@@ -28,18 +28,26 @@ regression step):
    trials cannot. One factor, not one per trait: several traits are spreads
    themselves (of a heading, of an approach angle), and a statistic of
    their effect cannot tell a population's mean of such a trait from its SD.
-   Then the emulator's level is corrected twice: a cohort is simulated from
-   the fitted population, the emulator's moments minus the cohort's are its
-   bias there, and the fit is repeated against the pilot's moments plus
-   that bias (`emulator_bias`).
-5. **Each participant** (reported, not used for the population): the traits
+   The virtual participants are drawn as the dry-run draws a population
+   (truncated to each trait's bounds, `truncated_draws`), so a fitted mean
+   is the population file's mean. The means are fitted to the statistics'
+   means weighted by their correlation and the SD factor to their SDs
+   (`fit_moments`).
+5. **Refinement** (`study.calibration.calibrate.refine`): the emulator's
+   slopes are noisy, and the means it fits can sit where the simulation
+   itself gives other moments. The means are then refined by Gauss-Newton
+   on simulated cohorts with common random numbers (the slopes from cohorts
+   with each trait stepped), which also gives each mean's standard error.
+   Without a refinement a stage's level can be corrected instead by
+   simulated cohorts at the fit (`emulator_bias`).
+6. **Each participant** (reported, not used for the population): the traits
    whose emulated statistics are nearest that participant's means, with
    Gauss-Newton standard errors (`fit_participant`).
 
 From published summary statistics (`fit_table_one`): the same moment fit
 to a Table I row (mean and SD over participants of duration, travel and
 proximity), for the population means of `TABLE1_TRAITS` and one factor on
-all their SDs (six moments cannot fit more).
+all their SDs (six moments cannot fit more), then the same refinement.
 
 Why by hand: the pieces are numpy's least squares and scipy's Latin hypercube
 and bounded least squares; what joins them (the emulator over simulated
@@ -57,6 +65,7 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.special import ndtr, ndtri
 from scipy.stats import qmc
 
 from ngsc.types import FloatArray
@@ -98,6 +107,11 @@ DC_STATISTICS: tuple[str, ...] = (
     "approach_deg",
     "overshoot_cm",
     "near_speed_ratio",
+    "wiggle_mm",
+    "heading_change_deg",
+    "excess_pct",
+    "approach_turn_deg",
+    "arrive_speed_ratio",
 )
 #: the statistics of an assisted method's trials the fit matches
 ASSIST_STATISTICS: tuple[str, ...] = (
@@ -127,6 +141,11 @@ _VIRTUAL = 400
 _SD_PRIOR_LOG = 2.0
 #: the local emulator's box is at least this share of the global box's width
 _LOCAL_MIN_WIDTH = 0.3
+#: rounds of the SD factor's fit and the means' fit in turn (`fit_moments`)
+_ALTERNATIONS = 2
+#: correlations between statistics are shrunk this share toward none (sampling error in
+#: them would otherwise let the fit lean on differences of nearly equal statistics)
+_CORR_SHRINK = 0.1
 
 
 @dataclass(frozen=True)
@@ -233,6 +252,9 @@ class Emulator:
     r2: FloatArray  # (K,)
     #: trials each design point played per method (one per environment)
     trials_per_point: int
+    #: (K, K) correlation of the statistics' residuals over the design points (None: none);
+    #: the virtual participants' noise has it, and the moment fit weighs with it
+    corr: FloatArray | None = None
 
     def predict(self, u: FloatArray) -> FloatArray:
         return np.asarray(_features(u) @ self.coef, dtype=float)
@@ -244,6 +266,7 @@ def fit_emulator(
     """Least squares per statistic over the design points where it is finite."""
     x = _features(u)
     p = x.shape[1]
+    residuals = np.full(y.shape, np.nan)
     coef = np.zeros((p, len(statistics)))
     scale = np.ones(len(statistics))
     r2 = np.zeros(len(statistics))
@@ -266,7 +289,27 @@ def fit_emulator(
         spread = float(np.var(yk))
         scale[k] = max(sd, 1e-6 * (abs(float(np.mean(yk))) + 1e-9), 1e-9)
         r2[k] = 1.0 - float(np.var(resid)) / spread if spread > 0 else 0.0
-    return Emulator(box, statistics, coef, scale, r2, trials_per_point)
+        residuals[ok, k] = resid
+    return Emulator(box, statistics, coef, scale, r2, trials_per_point, _correlation(residuals))
+
+
+def _correlation(residuals: FloatArray) -> FloatArray:
+    """The residuals' correlation matrix, pairwise over the rows where both are finite,
+    shrunk `_CORR_SHRINK` toward the identity and made positive definite."""
+    k = residuals.shape[1]
+    corr = np.eye(k)
+    ok = np.isfinite(residuals)
+    for i in range(k):
+        for j in range(i + 1, k):
+            both = ok[:, i] & ok[:, j]
+            if both.sum() > 10:
+                c = np.corrcoef(residuals[both, i], residuals[both, j])[0, 1]
+                corr[i, j] = corr[j, i] = c if math.isfinite(c) else 0.0
+    corr = (1.0 - _CORR_SHRINK) * corr + _CORR_SHRINK * np.eye(k)
+    values, vectors = np.linalg.eigh(corr)
+    corr = (vectors * np.maximum(values, 1e-3)) @ vectors.T
+    d = np.sqrt(np.diag(corr))
+    return np.asarray(corr / np.outer(d, d), dtype=float)
 
 
 @dataclass(frozen=True)
@@ -315,7 +358,9 @@ def fit_participant(
     return ParticipantFit(participant, emulator.box.from_unit(best.x), se, float(best.cost))
 
 
-def _distribution(name: str, old: TraitDistribution, mean: float, sd: float) -> TraitDistribution:
+def fitted_distribution(
+    name: str, old: TraitDistribution, mean: float, sd: float
+) -> TraitDistribution:
     """``old`` with a new mean and SD, kept valid (bounds widened within the trait's range)."""
     lo_valid, hi_valid = _TRAIT_RANGES[name]
     lo = max(min(old.min, mean - 3 * sd), lo_valid)
@@ -334,6 +379,42 @@ def _distribution(name: str, old: TraitDistribution, mean: float, sd: float) -> 
 
 def _round(x: float) -> float:
     return float(f"{x:.6g}")
+
+
+def truncated_draws(
+    d: TraitDistribution, mean: FloatArray, sd: FloatArray, z: FloatArray
+) -> FloatArray:
+    """The traits of standard normal draws ``z`` under ``d``'s law with ``mean`` and ``sd``.
+
+    Within ``d``'s bounds as `TraitDistribution.sample` keeps them (it redraws
+    until a draw falls inside: a truncated normal, or lognormal), but by the
+    inverse of the truncated law's CDF at each ``z``'s quantile, so that a
+    draw moves smoothly with the mean and SD for a fixed ``z`` (common random
+    numbers). ``mean`` and ``sd`` broadcast against ``z``.
+    """
+    z = np.asarray(z, dtype=float)
+    mean = np.broadcast_to(np.asarray(mean, dtype=float), z.shape)
+    sd = np.broadcast_to(np.asarray(sd, dtype=float), z.shape)
+    if d.min == d.max:
+        return np.full(z.shape, float(d.min))
+    spread = sd > 0
+    sd_ = np.where(spread, sd, 1.0)
+    if d.distribution == "normal":
+        loc, scale = mean, sd_
+        lo, hi = d.min, d.max
+    else:
+        m = np.maximum(mean, 1e-12)
+        sigma2 = np.log1p((sd_ / m) ** 2)
+        loc, scale = np.log(m) - sigma2 / 2, np.sqrt(sigma2)
+        lo = math.log(d.min) if d.min > 0 else -math.inf
+        hi = math.log(d.max)
+    a, b = ndtr((lo - loc) / scale), ndtr((hi - loc) / scale)
+    q = np.clip(a + ndtr(z) * (b - a), 1e-12, 1.0 - 1e-12)
+    x = loc + scale * ndtri(q)
+    if d.distribution != "normal":
+        x = np.exp(x)
+    x = np.where(spread, x, mean)
+    return np.asarray(np.clip(x, d.min, d.max), dtype=float)
 
 
 @dataclass
@@ -491,6 +572,7 @@ def fit_moments(
     trials_per_participant: float,
     seed: int,
     one_sd_factor: bool = False,
+    fit_sd: bool = True,
 ) -> MomentFit:
     """Population means (and SD factors) of the emulator's traits that give these moments.
 
@@ -502,7 +584,23 @@ def fit_moments(
     residual is divided by its standard error (``sd / sqrt(n)`` for a mean,
     ``sd / sqrt(2 (n - 1))`` for an SD, floored by the emulator's noise at
     that many trials). ``one_sd_factor`` fits one factor on all SDs (a Table
-    I row has too few moments for one per trait).
+    I row has too few moments for one per trait); ``fit_sd`` False keeps the
+    base population's SDs and fits the means alone.
+
+    The means are fitted to the statistics' means and the SD factor to their
+    SDs, in turn (`_ALTERNATIONS` rounds), not all to all at once: a
+    statistic's SD over participants has causes the factor does not scale
+    (trial noise, the traits not fitted, a population's SDs in other
+    proportions than the base's), and in a joint fit a mismatch there moves
+    the means to make up for it. The means are then fitted again weighted by
+    their correlation (two-step efficient method of moments, Hansen 1982):
+    the statistics of one
+    participant go together (a long path is a long trial), and weighing each
+    alone counts their shared information several times and the information
+    in their differences too little. The correlation is the virtual cohort's
+    at the first step's fit, its noise correlated as the emulator's residuals
+    are (`Emulator.corr`), shrunk `_CORR_SHRINK` toward none; the residuals of
+    the means are whitened with its Cholesky factor.
     """
     box = emulator.box
     names = box.names
@@ -516,46 +614,87 @@ def fit_moments(
     target_sd = np.asarray(target_sd, dtype=float)
     se_mean = np.maximum(target_sd / math.sqrt(n), floor)
     se_sd = np.maximum(target_sd / math.sqrt(2.0 * (n - 1)), floor)
-    base_sd = np.array([getattr(base, nm).sd for nm in names])
+    dists = [getattr(base, nm) for nm in names]
+    base_sd = np.array([dd.sd for dd in dists])
     rng = np.random.default_rng([seed, 7])
     z = rng.standard_normal((_VIRTUAL, d))
     noise = rng.standard_normal((_VIRTUAL, len(cols)))
+    if emulator.corr is not None:
+        noise = noise @ np.linalg.cholesky(emulator.corr[np.ix_(cols, cols)]).T
     k_f = 1 if one_sd_factor else d
+    #: whitens the standardised residuals of the means (the identity in the first step)
+    whiten = np.eye(len(cols))
+
+    def cohort(params: FloatArray) -> FloatArray:
+        mu = box.from_unit(params[:d])
+        sds = np.broadcast_to(np.exp(params[d:]), (d,)) * base_sd
+        # Drawn as the dry-run draws a population (truncated to each trait's bounds), so the
+        # fitted mean is the population file's mean; then kept in the emulator's box.
+        theta = np.column_stack(
+            [truncated_draws(dists[j], mu[j], sds[j], z[:, j]) for j in range(d)]
+        )
+        u = np.clip(box.to_unit(theta), 0.0, 1.0)
+        return np.asarray(emulator.predict(u)[:, cols] + resid_sd * noise, dtype=float)
 
     def moments(params: FloatArray) -> tuple[FloatArray, FloatArray]:
-        mu = box.from_unit(params[:d])
-        factors = np.exp(params[d:])
-        theta = mu + factors * base_sd * z
-        u = np.clip(box.to_unit(theta), 0.0, 1.0)
-        pred = emulator.predict(u)[:, cols] + resid_sd * noise
+        pred = cohort(params)
         return pred.mean(axis=0), pred.std(axis=0, ddof=1)
 
-    def residuals(params: FloatArray) -> FloatArray:
-        m, s = moments(params)
-        prior = np.concatenate([(params[:d] - 0.5) / _PRIOR_WIDTH, params[d:] / _SD_PRIOR_LOG])
-        return np.concatenate([(m - target_mean) / se_mean, (s - target_sd) / se_sd, prior])
+    def mean_residuals(u: FloatArray, logf: FloatArray) -> FloatArray:
+        m, _ = moments(np.concatenate([u, logf]))
+        return np.concatenate([whiten @ ((m - target_mean) / se_mean), (u - 0.5) / _PRIOR_WIDTH])
 
-    lower = np.concatenate([np.zeros(d), np.full(k_f, math.log(0.05))])
-    upper = np.concatenate([np.ones(d), np.full(k_f, math.log(4.0))])
-    starts = [np.concatenate([np.full(d, 0.5), np.zeros(k_f)])]
-    starts += [
-        np.concatenate([u, np.zeros(k_f)]) for u in qmc.LatinHypercube(d, seed=seed).random(4)
-    ]
-    best = None
-    for x0 in starts:
-        res = least_squares(residuals, x0, bounds=(lower, upper), method="trf", diff_step=1e-3)
-        if best is None or res.cost < best.cost:
-            best = res
-    assert best is not None
-    m, s = moments(best.x)
-    factors = np.broadcast_to(np.exp(best.x[d:]), (d,)).copy()
-    mu = box.from_unit(best.x[:d])
+    def sd_residuals(logf: FloatArray, u: FloatArray) -> FloatArray:
+        _, s = moments(np.concatenate([u, logf]))
+        return np.concatenate([(s - target_sd) / se_sd, logf / _SD_PRIOR_LOG])
+
+    def fit_means(logf: FloatArray, starts: Sequence[FloatArray]) -> FloatArray:
+        best = None
+        for u0 in starts:
+            res = least_squares(
+                mean_residuals, u0, args=(logf,), bounds=(0.0, 1.0), method="trf", diff_step=1e-3
+            )
+            if best is None or res.cost < best.cost:
+                best = res
+        assert best is not None
+        return np.asarray(best.x, dtype=float)
+
+    def fit_sds(u: FloatArray, logf: FloatArray) -> FloatArray:
+        bounds = (np.full(k_f, math.log(0.05)), np.full(k_f, math.log(4.0)))
+        res = least_squares(
+            sd_residuals, logf, args=(u,), bounds=bounds, method="trf", diff_step=1e-3
+        )
+        return np.asarray(res.x, dtype=float)
+
+    centre = np.full(d, 0.5)
+    logf = np.zeros(k_f)
+    rounds = _ALTERNATIONS if fit_sd else 0
+    u = fit_means(logf, [centre, *qmc.LatinHypercube(d, seed=seed).random(4)])
+    for _ in range(rounds):
+        logf = fit_sds(u, logf)
+        u = fit_means(logf, [u])
+    if len(cols) > 1:
+        corr = np.corrcoef(cohort(np.concatenate([u, logf])), rowvar=False)
+        corr = np.where(np.isfinite(corr), corr, 0.0)
+        corr = (1.0 - _CORR_SHRINK) * corr + _CORR_SHRINK * np.eye(len(cols))
+        np.fill_diagonal(corr, 1.0)
+        whiten = np.linalg.inv(np.linalg.cholesky(corr))
+        u = fit_means(logf, [u, centre])
+        for _ in range(rounds):
+            logf = fit_sds(u, logf)
+            u = fit_means(logf, [u])
+    x = np.concatenate([u, logf])
+    cost = 0.5 * float(np.sum(mean_residuals(u, logf) ** 2) + np.sum(sd_residuals(logf, u) ** 2))
+
+    m, s = moments(x)
+    factors = np.broadcast_to(np.exp(logf), (d,)).copy()
+    mu = box.from_unit(u)
     changes = {
-        nm: _distribution(nm, getattr(base, nm), float(mu[j]), float(factors[j] * base_sd[j]))
+        nm: fitted_distribution(nm, getattr(base, nm), float(mu[j]), float(factors[j] * base_sd[j]))
         for j, nm in enumerate(names)
     }
     predicted = [(float(m[i]), float(s[i])) for i in range(len(cols))]
-    return MomentFit(replace(base, **changes), predicted, factors, float(best.cost), cols)
+    return MomentFit(replace(base, **changes), predicted, factors, cost, cols)
 
 
 def fit_pilot_population(
@@ -566,6 +705,7 @@ def fit_pilot_population(
     *,
     seed: int,
     bias: tuple[FloatArray, FloatArray] | None = None,
+    fit_sd: bool = True,
 ) -> MomentFit:
     """The population whose cohort's moments match the pilot's: each statistic's mean and SD.
 
@@ -601,6 +741,7 @@ def fit_pilot_population(
         trials_per_participant=trials,
         seed=seed,
         one_sd_factor=True,
+        fit_sd=fit_sd,
     )
 
 

@@ -37,9 +37,12 @@ def population_toml(cal: Calibration) -> str:
         "",
         "[simulation.population]",
     ]
+    se = {n: e for ref in cal.refinements for n, e in zip(ref.names, ref.se, strict=True)}
     for f in fields(PopulationSpec):
         d = asdict(getattr(cal.population, f.name))
         mark = "  # fitted" if f.name in fitted else ""
+        if f.name in se:
+            mark += f", standard error of the mean {_num(se[f.name])}"
         lines.append(
             f"{f.name} = {{ mean = {_num(d['mean'])}, sd = {_num(d['sd'])},"
             f" min = {_num(d['min'])}, max = {_num(d['max'])},"
@@ -127,10 +130,28 @@ def report_markdown(cal: Calibration) -> str:
             line += f" {_fmt(r['emulator_r2'])} |"
         out.append(line)
     out += ["", "## Calibrated population (fitted traits)", ""]
-    out += ["| trait | mean | sd | min | max |", "|:--|--:|--:|--:|--:|"]
+    se = {n: e for ref in cal.refinements for n, e in zip(ref.names, ref.se, strict=True)}
+    for ref in cal.refinements:
+        out += [
+            f"The means of {', '.join(ref.names)} were refined on simulated cohorts with common"
+            f" random numbers ({len(ref.path) - 1} cohort(s) after the start and the slopes,"
+            f" {ref.trials} trials; cost, the whitened squared distance to the fitted-to means"
+            f" over {ref.matched} statistics: {' -> '.join(f'{c:.1f}' for _, c in ref.path)};"
+            " the lowest kept).",
+            "",
+        ]
+    if se:
+        out += [
+            "± is the standard error of a mean that the noise of the fitted-to data and of the"
+            " cohorts leaves, from the cohorts' slopes: a trait whose error is a large share of"
+            " its range is one these data barely tell.",
+            "",
+        ]
+    out += ["| trait | mean | ± | sd | min | max |", "|:--|--:|--:|--:|--:|--:|"]
     for name in cal.fitted:
         d = getattr(cal.population, name)
-        out.append(f"| {name} | {d.mean:.4g} | {d.sd:.4g} | {d.min:.4g} | {d.max:.4g} |")
+        err = f"{se[name]:.2g}" if name in se else "–"
+        out.append(f"| {name} | {d.mean:.4g} | {err} | {d.sd:.4g} | {d.min:.4g} | {d.max:.4g} |")
     if cal.fits:
         out += ["", "## Each participant's fitted traits (± standard error)", ""]
         out += ["| participant | " + " | ".join(cal.fitted) + " |"]

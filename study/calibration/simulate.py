@@ -167,10 +167,9 @@ _WORKER: _Simulator | None = None
 
 
 def _init(pf: ProtocolFile) -> None:
+    # Single-threaded BLAS comes from the environment (`one_thread_per_worker`); the trial
+    # path imports no torch.
     global _WORKER
-    import torch
-
-    torch.set_num_threads(1)
     _WORKER = _Simulator(pf)
 
 

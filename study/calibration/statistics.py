@@ -30,6 +30,20 @@ Statistics (`STATISTICS`, with units):
 - ``near_speed_ratio``: the median speed within 5 cm of the pole's surface
   over the cruise speed (caution near the pole); NaN if it never came that
   close;
+- ``wiggle_mm``: the path resampled every 5 mm of its length, the median
+  distance of each point from the chord between the points 8 cm before and
+  after it along the path (how far the path bends away from straight at the
+  scale a wandering heading bends it; independent of speed);
+- ``heading_change_deg``: on the same resampled path, the median absolute
+  change of the heading of 2 cm chords over 4 cm of path (wandering and
+  corrections, by path length rather than time);
+- ``excess_pct``: the path's length over the straight start -> object ->
+  place distance, minus 1, in % (any way other than the straight one);
+- ``approach_turn_deg``: the angle between the path's chord from 15 cm to 6
+  cm before the object (and before the place) and the chord from 6 cm to it,
+  averaged (how much the final approach turns: approach directions);
+- ``arrive_speed_ratio``: the speed on first coming within 1 cm of the
+  object (and of the place) over the cruise speed, averaged (braking late);
 - ``failed_triggers``: trigger pulls that grasped nothing or were refused, and
   releases off the place;
 - ``push_pct``: the mean magnitude of the user's planar command, % of the
@@ -69,6 +83,11 @@ STATISTICS: dict[str, str] = {
     "approach_deg": "deg",
     "overshoot_cm": "cm",
     "near_speed_ratio": "",
+    "wiggle_mm": "mm",
+    "heading_change_deg": "deg",
+    "excess_pct": "%",
+    "approach_turn_deg": "deg",
+    "arrive_speed_ratio": "",
     "failed_triggers": "",
     "push_pct": "%",
 }
@@ -84,6 +103,17 @@ _HEADING_SPEED_M_S = 0.02
 _APPROACH_M = 0.06
 #: within this distance (m) of the pole's surface it is near the pole
 _NEAR_POLE_M = 0.05
+#: the path's resampling step (m) for the statistics of its shape
+_PATH_STEP_M = 0.005
+#: ``wiggle_mm``'s chord reaches this far (m) along the path on each side of a point
+_WIGGLE_HALF_M = 0.08
+#: ``heading_change_deg``: headings of chords this long (m), compared this far (m) apart
+_HEADING_CHORD_M = 0.02
+_HEADING_LAG_M = 0.04
+#: ``approach_turn_deg`` compares the chord from this far (m) to `_APPROACH_M` with the last
+_APPROACH_FAR_M = 0.15
+#: ``arrive_speed_ratio``: the speed on first coming this close (m) to a goal
+_ARRIVE_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -116,6 +146,64 @@ def _speeds(t: FloatArray, x: FloatArray, y: FloatArray) -> FloatArray:
     with np.errstate(divide="ignore", invalid="ignore"):
         v = np.where(dt > 0, step / np.where(dt > 0, dt, 1.0), 0.0)
     return v
+
+
+def _resampled(x: FloatArray, y: FloatArray, step: float) -> tuple[FloatArray, FloatArray]:
+    """The path at every ``step`` metres of its length (linear interpolation)."""
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+    q = np.arange(0.0, float(s[-1]), step)
+    return np.interp(q, s, x), np.interp(q, s, y)
+
+
+def _shape_statistics(x: FloatArray, y: FloatArray) -> tuple[float, float]:
+    """(``wiggle_mm``, ``heading_change_deg``) of a path (module docstring); NaN if too short."""
+    px, py = _resampled(x, y, _PATH_STEP_M)
+    wiggle = heading = math.nan
+    k = round(_WIGGLE_HALF_M / _PATH_STEP_M)
+    if len(px) > 2 * k + 2:
+        ax, ay, bx, by = px[: -2 * k], py[: -2 * k], px[2 * k :], py[2 * k :]
+        cx, cy = px[k:-k], py[k:-k]
+        chord = np.hypot(bx - ax, by - ay)
+        # A chord much shorter than its path turned back on itself: no bend to measure.
+        ok = chord > 0.75 * 2 * _WIGGLE_HALF_M
+        if ok.any():
+            cross = np.abs((bx - ax) * (cy - ay) - (by - ay) * (cx - ax))
+            wiggle = 1000.0 * float(np.median(cross[ok] / chord[ok]))
+    c, lag = round(_HEADING_CHORD_M / _PATH_STEP_M), round(_HEADING_LAG_M / _PATH_STEP_M)
+    if len(px) > c + lag + 2:
+        h = np.arctan2(py[c:] - py[:-c], px[c:] - px[:-c])
+        change = np.abs(np.angle(np.exp(1j * (h[lag:] - h[:-lag]))))
+        heading = math.degrees(float(np.median(change)))
+    return wiggle, heading
+
+
+def _approach_turn_and_arrival(
+    t: FloatArray,
+    x: FloatArray,
+    y: FloatArray,
+    v: FloatArray,
+    until_s: float,
+    since_s: float,
+    goal: tuple[float, float],
+) -> tuple[float, float]:
+    """(the final approach's turn in degrees, the speed on arriving within `_ARRIVE_M`, m/s)."""
+    sel = (t >= since_s) & (t <= until_s)
+    px, py = x[sel], y[sel]
+    d = np.hypot(px - goal[0], py - goal[1])
+    turn = arrive = math.nan
+    near, far = np.flatnonzero(d > _APPROACH_M), np.flatnonzero(d > _APPROACH_FAR_M)
+    if len(near) and len(far) and far[-1] < near[-1]:
+        i, j = int(far[-1]), int(near[-1])
+        a = np.array([px[j] - px[i], py[j] - py[i]])
+        b = np.array([goal[0] - px[j], goal[1] - py[j]])
+        norm = float(np.linalg.norm(a) * np.linalg.norm(b))
+        if norm > 1e-12:
+            turn = math.degrees(math.acos(min(max(float(a @ b) / norm, -1.0), 1.0)))
+    # v[i] is the speed from sample i to i + 1: the one arriving at sample i + 1.
+    arrived = np.flatnonzero(sel[1:] & (np.hypot(x[1:] - goal[0], y[1:] - goal[1]) < _ARRIVE_M))
+    if len(arrived):
+        arrive = float(v[int(arrived[0])])
+    return turn, arrive
 
 
 def _approach_and_overshoot(
@@ -211,6 +299,7 @@ def trial_statistics(
         [x - workspace.x_min_m, workspace.x_max_m - x, y - workspace.y_min_m, workspace.y_max_m - y]
     )
     out["border_pct"] = 100.0 * float((edge <= _BORDER_M).mean())
+    out["wiggle_mm"], out["heading_change_deg"] = _shape_statistics(x, y)
 
     grasps = [(tt, d) for tt, k, d in record.events if k == "grasp" and _is_target(d, environment)]
     releases = _event_times(record.events, "release")
@@ -226,6 +315,10 @@ def trial_statistics(
             t, x, y, grasp_t, start, (target.x_m, target.y_m), (float(x[0]), float(y[0]))
         )
         angles, overshoots = [a1], [o1]
+        cruise_m_s = out["cruise_cm_s"] / 100.0
+        tr1, ar1 = _approach_turn_and_arrival(t, x, y, v, grasp_t, start, (target.x_m, target.y_m))
+        turns, arrivals = [tr1], [ar1 / cruise_m_s if cruise_m_s > 0 else math.nan]
+        straight = math.hypot(target.x_m - float(x[0]), target.y_m - float(y[0]))
         after = [r for r in releases if r >= grasp_t]
         if after:
             gi = int(np.searchsorted(t, grasp_t))
@@ -236,8 +329,18 @@ def trial_statistics(
             )
             angles.append(a2)
             overshoots.append(o2)
+            tr2, ar2 = _approach_turn_and_arrival(
+                t, x, y, v, after[-1], grasp_t, (place.x_m, place.y_m)
+            )
+            turns.append(tr2)
+            arrivals.append(ar2 / cruise_m_s if cruise_m_s > 0 else math.nan)
+            straight += math.hypot(place.x_m - target.x_m, place.y_m - target.y_m)
+            if straight > 0:
+                out["excess_pct"] = 100.0 * (out["travel_cm"] / (100.0 * straight) - 1.0)
         out["approach_deg"] = _nanmean(angles)
         out["overshoot_cm"] = _nanmean(overshoots)
+        out["approach_turn_deg"] = _nanmean(turns)
+        out["arrive_speed_ratio"] = _nanmean(arrivals)
     return out
 
 

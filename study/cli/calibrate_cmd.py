@@ -32,13 +32,12 @@ def calibrate(
         ),
     ] = None,
     table1: Annotated[
-        Path | None,
+        str | None,
         typer.Option(
             "--table1",
-            dir_okay=False,
             help="A Table I as `study analyze` writes it (table1.csv: method, <stat>_mean,"
-            " <stat>_sd, <stat>_n): fit to one published row (--method). The paper's is"
-            " protocols/ngsc_2020_table1.csv.",
+            " <stat>_sd, <stat>_n): fit to one published row (--method). 'paper' is the"
+            " paper's (protocols/ngsc_2020_table1.csv, installed with the package).",
         ),
     ] = None,
     method: Annotated[
@@ -114,9 +113,10 @@ def calibrate(
     figure.
 
     Examples: study calibrate --db pilot.db --out population.toml;
-    study calibrate --table1 protocols/ngsc_2020_table1.csv --method DC --out paper-dc.toml
+    study calibrate --table1 paper --method DC --out paper-dc.toml
     """
     from study.calibration.calibrate import (
+        PAPER_TABLE_ONE,
         calibrate_pilot,
         calibrate_table_one,
         read_table_one,
@@ -151,7 +151,8 @@ def calibrate(
         else:
             assert table1 is not None
             pf = protocol_or_fail(protocol if protocol is not None else DEFAULT_PROTOCOL)
-            row = read_table_one(table1, method, participants)
+            path = PAPER_TABLE_ONE if table1 == "paper" else Path(table1)
+            row = read_table_one(path, method, participants)
             with _Bars() as bars:
                 cal = calibrate_table_one(
                     row,

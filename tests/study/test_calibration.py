@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -111,6 +112,68 @@ def test_border_time_pauses_and_a_side_approach() -> None:
     assert s["pause_pct"] > 5
     assert s["approach_deg"] > 20
     assert s["travel_cm"] > straight["travel_cm"]
+
+
+def _pick_and_place(to_object: np.ndarray, to_place: np.ndarray) -> dict[str, float]:
+    """The statistics of a trial that follows the two legs, grasping and releasing at their ends."""
+    path = np.vstack([to_object, to_place[1:]])
+    t_grasp, t_release = (len(to_object) - 1) / 30, (len(path) - 1) / 30
+    events = [
+        (0.0, "first_input", ""),
+        (t_grasp, "grasp", '{"object": 0, "target": true}'),
+        (t_release, "release", '{"object": 0, "success": true}'),
+    ]
+    return trial_statistics(_record(path, events=events), ENV, TABLE_WORKSPACE, 0.1)
+
+
+def _wavy(a: np.ndarray, b: np.ndarray, amplitude: float, wavelength: float = 0.2) -> np.ndarray:
+    line = _line(a, b)
+    along = np.linalg.norm(line - a, axis=1)
+    u = (b - a) / np.linalg.norm(b - a)
+    side = np.array([-u[1], u[0]])
+    return line + amplitude * np.sin(2 * np.pi * along / wavelength)[:, None] * side
+
+
+def test_path_shape_statistics() -> None:
+    target = ENV.objects[ENV.target_index]
+    start = np.array([ENV.start.x_m, ENV.start.y_m])
+    obj = np.array([target.x_m, target.y_m])
+    place = np.array([ENV.place.x_m, ENV.place.y_m])
+    straight = _pick_and_place(_line(start, obj), _line(obj, place))
+    assert straight["excess_pct"] == pytest.approx(0.0, abs=0.1)
+    assert straight["wiggle_mm"] == pytest.approx(0.0, abs=0.05)
+    assert straight["heading_change_deg"] == pytest.approx(0.0, abs=0.1)
+    assert straight["approach_turn_deg"] == pytest.approx(0.0, abs=0.1)
+    assert straight["arrive_speed_ratio"] == pytest.approx(1.0, abs=0.05)
+    # A path that weaves 1.5 cm either side of the straight line, 20 cm a wave.
+    wavy = _pick_and_place(_wavy(start, obj, 0.015), _wavy(obj, place, 0.015))
+    assert wavy["wiggle_mm"] > 5.0
+    assert wavy["heading_change_deg"] > 15.0
+    assert wavy["excess_pct"] > 3.0
+
+    # Each goal approached through a point 8 cm out at 60 degrees to the straight way in.
+    def via(a: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        u = (goal - a) / np.linalg.norm(goal - a)
+        c, s_ = np.cos(np.radians(60)), np.sin(np.radians(60))
+        point = goal - 0.08 * np.array([c * u[0] - s_ * u[1], s_ * u[0] + c * u[1]])
+        return np.vstack([_line(a, point), _line(point, goal)[1:]])
+
+    side = _pick_and_place(via(start, obj), via(obj, place))
+    assert side["approach_turn_deg"] > 20.0
+    assert side["excess_pct"] > straight["excess_pct"]
+
+    # Braking: the last 6 cm to each goal at a speed falling with the distance left.
+    def braking(a: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        u = (goal - a) / np.linalg.norm(goal - a)
+        brake = goal - 0.06 * u
+        d, out = 0.06, [brake]
+        while d > 0.002:
+            d -= max(0.05 * d / 0.06, 0.002) / 30
+            out.append(goal - max(d, 0.0) * u)
+        return np.vstack([_line(a, brake), np.array(out)[1:], goal])
+
+    slow = _pick_and_place(braking(start, obj), braking(obj, place))
+    assert slow["arrive_speed_ratio"] < 0.4 < straight["arrive_speed_ratio"]
 
 
 def test_failed_triggers_count_empty_pulls_and_releases_off_the_place() -> None:
@@ -239,6 +302,22 @@ def test_calibrate_refuses_a_pilot_without_enough_trials(tmp_path: Path) -> None
     assert not (tmp_path / "p.toml").exists()
 
 
+def test_table1_paper_is_the_installed_copy_of_the_papers_table(tmp_path: Path) -> None:
+    from study.calibration.calibrate import PAPER_TABLE_ONE
+
+    repo = REPO / "protocols" / "ngsc_2020_table1.csv"
+    assert PAPER_TABLE_ONE.read_bytes() == repo.read_bytes()
+    # The CLI resolves "paper" to it: a method the paper's table has no row for is refused
+    # naming the rows it has.
+    result = study_cli(
+        "calibrate", "--table1", "paper", "--method", "PF", "--out", str(tmp_path / "p.toml")
+    )
+    assert result.exit_code == 2, result.output
+    assert "has no row for method 'PF' (rows: DC, LB, NG, OA)" in result.output.replace("\n", "")
+    assert "ngsc_2020_table1.csv" in result.output
+    assert not (tmp_path / "p.toml").exists()
+
+
 def test_calibrate_needs_one_source(tmp_path: Path) -> None:
     result = study_cli("calibrate", "--out", str(tmp_path / "p.toml"))
     assert result.exit_code == 2
@@ -294,3 +373,96 @@ def test_a_paired_statistic_is_each_participants_difference() -> None:
     assert math.isnan(means[1, 0]) and means[1, 1] == 80.0
     assert counts.tolist() == [[1, 2], [0, 1]]
     assert str(stats[0]) == "LB-DC.travel_cm"
+
+
+def _fake_simulate(pf, trials, *, workers=1, progress=None):
+    """Statistics linear in two traits, plus noise fixed by each trial's seed (as a simulated
+    trial's noise is): what `refine` must invert."""
+    out = []
+    for trial in trials:
+        noise = np.random.default_rng(list(trial.seed)).normal(0.0, 1.0, 3)
+        tr = trial.traits
+        out.append(
+            {
+                "duration_s": 30.0 - 200.0 * tr.preferred_speed_m_s + 0.5 * noise[0],
+                "travel_cm": 70.0 + 300.0 * tr.obstacle_margin_m + 2.0 * noise[1],
+                "proximity_cm": 90.0 * tr.obstacle_margin_m + 0.2 * noise[2],
+            }
+        )
+        if progress is not None:
+            progress(1)
+    return out
+
+
+def test_refine_recovers_the_means_of_a_known_linear_simulation(monkeypatch) -> None:
+    from study.calibration import calibrate as C
+    from study.calibration.fit import Box, Statistic
+    from study.config.protocol import load_protocol
+
+    monkeypatch.setattr(C, "simulate", _fake_simulate)
+    pf = load_protocol(REPO / "protocols" / "ngsc_2020.toml")
+    names = ("preferred_speed_m_s", "obstacle_margin_m")
+    statistics = [Statistic("DC", n) for n in ("duration_s", "travel_cm", "proximity_cm")]
+    true_speed, true_margin = 0.05, 0.03
+    target = np.array([30 - 200 * true_speed, 70 + 300 * true_margin, 90 * true_margin])
+    se = np.array([0.05, 0.2, 0.02])
+    # Speed 0.06, margin 0.035: off the truth; narrow SDs, so that the bounds do not move the
+    # cohort's means away from the population's (`test_crn_values_follow_the_sampler` has that).
+    base = pf.population
+    start = replace(
+        base,
+        preferred_speed_m_s=replace(base.preferred_speed_m_s, sd=0.001),
+        obstacle_margin_m=replace(base.obstacle_margin_m, sd=0.001),
+    )
+    pop, ref = C.refine(
+        pf, start, names, ["DC"], ["E1", "E2"], statistics, target, se, sets=1, seed=3,
+        workers=1, progress=lambda what, n: (lambda k: None), bounds=Box.of(start, names),
+        participants=8, steps=2,
+    )  # fmt: skip
+    # Common random numbers make the slopes exact and the antithetic draws make the cohort's
+    # mean the population's: the cohort's noise (SD 0.5 s over 2 trials and 8 people) is
+    # what is left, the same at every point.
+    assert pop.preferred_speed_m_s.mean == pytest.approx(true_speed, abs=1e-3)
+    assert pop.obstacle_margin_m.mean == pytest.approx(true_margin, abs=1e-3)
+    assert pop.preferred_speed_m_s.sd == start.preferred_speed_m_s.sd  # SDs untouched
+    assert ref.path[-1][1] < ref.path[0][1] / 100
+    assert ref.trials == (1 + 2 + 2) * 8 * 2
+    assert ref.matched == 3
+    # The reported SE is the target's noise (0.05 s) and the cohort's own (SD about 0.4 s over
+    # 8 people) through the slope, 200 s per (m/s).
+    assert ref.se[0] == pytest.approx(math.hypot(0.05, 0.4 / math.sqrt(8)) / 200, rel=0.25)
+    # A target no population in the bounds reaches ends at the bound.
+    pop, _ = C.refine(
+        pf, start, names, ["DC"], ["E1"], statistics, target + np.array([-50.0, 0, 0]), se,
+        sets=1, seed=3, workers=1, progress=lambda what, n: (lambda k: None),
+        bounds=Box.of(start, names), participants=4, steps=1,
+    )  # fmt: skip
+    assert pop.preferred_speed_m_s.mean == pytest.approx(start.preferred_speed_m_s.max)
+
+
+@pytest.mark.parametrize(
+    ("mean", "sd", "lo", "hi", "distribution"),
+    [
+        (0.1, 0.05, 0.0, 0.5, "normal"),  # a trait near its lower bound: truncation shifts it
+        (0.35, 0.15, 0.0, 0.8, "normal"),
+        (0.045, 0.015, 0.025, 0.1, "lognormal"),
+    ],
+)
+def test_crn_values_follow_the_sampler(mean, sd, lo, hi, distribution) -> None:
+    # The refinement's participants have the traits `TraitDistribution.sample` would draw
+    # (redrawn into the bounds), as the pilot's simulated participants had.
+    from study.calibration.calibrate import _crn_value
+    from study.participants.traits import TraitDistribution
+
+    d = TraitDistribution(mean, sd, lo, hi, distribution)
+    rng = np.random.default_rng(0)
+    drawn = np.array([d.sample(rng) for _ in range(20000)])
+    crn = np.array([_crn_value(d, mean, z) for z in rng.standard_normal(20000)])
+    assert crn.min() >= lo and crn.max() <= hi
+    assert crn.mean() == pytest.approx(drawn.mean(), abs=3 * drawn.std() / np.sqrt(10000))
+    assert np.quantile(crn, [0.1, 0.5, 0.9]) == pytest.approx(
+        np.quantile(drawn, [0.1, 0.5, 0.9]), abs=0.05 * sd
+    )
+    # and move smoothly with the mean for a fixed draw
+    values = [_crn_value(d, m, 0.3) for m in np.linspace(mean * 0.9, mean * 1.1, 5)]
+    assert np.all(np.diff(values) > 0)
