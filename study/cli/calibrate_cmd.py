@@ -35,6 +35,7 @@ def calibrate(
         str | None,
         typer.Option(
             "--table1",
+            metavar="FILE|paper",
             help="A Table I as `study analyze` writes it (table1.csv: method, <stat>_mean,"
             " <stat>_sd, <stat>_n): fit to one published row (--method). 'paper' is the"
             " paper's (protocols/ngsc_2020_table1.csv, installed with the package).",
@@ -104,8 +105,9 @@ def calibrate(
     statistics (speed, path length and shape, closest approach, pauses,
     border, approach directions, overshoot, time to grasp) is fitted to
     simulated trials, then the population whose cohort has the pilot's mean
-    and SD of each statistic is found, and simulated cohorts correct the
-    emulator's level (study/calibration/fit.py). Timeouts are left out, as
+    and SD of each statistic is found; its means are then refined by
+    Gauss-Newton on simulated cohorts, which also gives each mean's standard
+    error (study/calibration/fit.py, calibrate.py). Timeouts are left out, as
     in Table I. Direct control alone fits every trait that does not involve
     assistance; the pilot's other methods fit the rest. Writes the
     population file for `study dry-run --population`, and beside it the
