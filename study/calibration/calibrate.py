@@ -35,7 +35,6 @@ from study.calibration.fit import (
     assistance_statistics,
     build_emulator,
     design_points,
-    emulator_bias,
     fit_participant,
     fit_pilot_population,
     fit_table_one,
@@ -59,8 +58,6 @@ PAPER_TABLE_ONE = Path(str(resources.files("study.protocols").joinpath("ngsc_202
 MIN_DC_TRIALS = 8
 #: participants a population's SDs need
 MIN_PARTICIPANTS = 2
-#: participants of each cohort that corrects the emulator's level
-_CORRECTION_PARTICIPANTS = 32
 #: participants of each cohort of the refinement (`refine`), in antithetic pairs
 _REFINE_PARTICIPANTS = 32
 #: ... and of the assistance stage's (each plays every method)
@@ -322,7 +319,8 @@ def calibrate_pilot(
 
 @dataclass
 class _Stage:
-    """Runs emulator designs and moment fits, counting the simulated trials."""
+    """Runs emulator designs and moment fits, counting the simulated trials (the means it
+    finds are then refined, `refine`)."""
 
     pf: ProtocolFile
     environments: list[str]
@@ -332,11 +330,6 @@ class _Stage:
     progress: Progress
     trials: int = 0
     rounds_run: int = 0
-    #: simulated cohorts that correct the emulator's level after its last round (none where
-    #: `refine` follows)
-    corrections: int = 0
-    #: participants of each such cohort
-    correction_participants: int = _CORRECTION_PARTICIPANTS
     #: whether the moment fits fit an SD factor (else the base population's SDs)
     fit_sd: bool = True
 
@@ -391,31 +384,6 @@ class _Stage:
             )
             population = fit.population
         assert emulator is not None
-        # The emulator's level, corrected by simulating a cohort at the fit: its
-        # gradients steer, the simulated cohort says where the fit really lands.
-        sets = max(1, round(float(np.nanmedian(counts)) / len(self.environments)))
-        for c in range(self.corrections):
-            cohort = _check_cohort(
-                self.pf, population, methods, self.environments, self.correction_participants,
-                sets, self.seed + 7,
-            )  # fmt: skip
-            label = f"correction trials ({', '.join(methods)}, {c + 1} of {self.corrections})"
-            stats = simulate(
-                self.pf, cohort, workers=self.workers, progress=self.progress(label, len(cohort))
-            )
-            self.trials += len(cohort)
-            _, simulated, _ = participant_means(_cohort_rows(cohort, stats), emulator.statistics)
-            bias = emulator_bias(fit, simulated, len(emulator.statistics))
-            fit = fit_pilot_population(
-                emulator,
-                base_with(population, base, names),
-                observed,
-                counts,
-                seed=self.seed,
-                bias=bias,
-                fit_sd=self.fit_sd,
-            )
-            population = fit.population
         return population, emulator
 
 
@@ -671,14 +639,13 @@ def calibrate_table_one(
     population = base
     rounds = 2
 
-    def refit(bias: Any = None) -> Any:
+    def refit() -> Any:
         return fit_table_one(
             emulator,
             base_with(population, base, names),
             row,
             trials_per_participant=sets * len(environments),
             seed=seed,
-            bias=bias,
         )
 
     for r in range(rounds):

@@ -38,8 +38,6 @@ regression step):
    itself gives other moments. The means are then refined by Gauss-Newton
    on simulated cohorts with common random numbers (the slopes from cohorts
    with each trait stepped), which also gives each mean's standard error.
-   Without a refinement a stage's level can be corrected instead by
-   simulated cohorts at the fit (`emulator_bias`).
 6. **Each participant** (reported, not used for the population): the traits
    whose emulated statistics are nearest that participant's means, with
    Gauss-Newton standard errors (`fit_participant`).
@@ -704,7 +702,6 @@ def fit_pilot_population(
     counts: FloatArray,
     *,
     seed: int,
-    bias: tuple[FloatArray, FloatArray] | None = None,
     fit_sd: bool = True,
 ) -> MomentFit:
     """The population whose cohort's moments match the pilot's: each statistic's mean and SD.
@@ -712,9 +709,7 @@ def fit_pilot_population(
     ``observed`` (participants, K) are the participants' means, ``counts``
     the trials behind them. Pooling the participants is what identifies the
     traits a single participant's few trials cannot (their fits are reported
-    beside, `fit_participant`). ``bias`` is the emulator's (mean, SD) minus a
-    simulated cohort's, per statistic (K,), near the population: the emulator
-    is then asked for the pilot's moments plus its bias (`emulator_bias`).
+    beside, `fit_participant`).
     """
     cols, means, sds = [], [], []
     for k in range(observed.shape[1]):
@@ -727,10 +722,6 @@ def fit_pilot_population(
         raise CalibrationError("no statistic has values from two participants")
     trials = float(np.nanmedian(np.where(counts > 0, counts, np.nan)))
     target_mean, target_sd = np.array(means), np.array(sds)
-    if bias is not None:
-        mean_bias, sd_bias = (np.nan_to_num(np.asarray(b, dtype=float)[cols]) for b in bias)
-        target_mean = target_mean + mean_bias
-        target_sd = np.maximum(target_sd + sd_bias, 0.25 * target_sd)
     return fit_moments(
         emulator,
         base,
@@ -745,21 +736,6 @@ def fit_pilot_population(
     )
 
 
-def emulator_bias(fit: MomentFit, simulated: FloatArray, k: int) -> tuple[FloatArray, FloatArray]:
-    """(mean, SD) per statistic of the emulated cohort of ``fit`` minus a simulated one's.
-
-    ``simulated`` (participants, ``k``) are the participants' means of a cohort
-    simulated from ``fit.population``; a statistic not matched is 0.
-    """
-    mean_bias, sd_bias = np.zeros(k), np.zeros(k)
-    for i, col in enumerate(fit.columns):
-        v = simulated[:, col][np.isfinite(simulated[:, col])]
-        if len(v) >= 2:
-            mean_bias[col] = fit.predicted[i][0] - float(v.mean())
-            sd_bias[col] = fit.predicted[i][1] - float(v.std(ddof=1))
-    return mean_bias, sd_bias
-
-
 def fit_table_one(
     emulator: Emulator,
     base: PopulationSpec,
@@ -767,12 +743,8 @@ def fit_table_one(
     *,
     trials_per_participant: int,
     seed: int,
-    bias: tuple[FloatArray, FloatArray] | None = None,
 ) -> TableFit:
-    """Population means of the emulator's traits and one SD factor that reproduce ``row``.
-
-    ``bias`` corrects the emulator's level as in `fit_pilot_population`.
-    """
+    """Population means of the emulator's traits and one SD factor that reproduce ``row``."""
     index = {str(s): k for k, s in enumerate(emulator.statistics)}
     names = [n for n in TABLE1_STATISTICS if n in row.values]
     missing = [f"{row.method}.{n}" for n in names if f"{row.method}.{n}" not in index]
@@ -781,9 +753,6 @@ def fit_table_one(
     cols = [index[f"{row.method}.{n}"] for n in names]
     target_mean = np.array([row.values[n][0] for n in names])
     target_sd = np.array([row.values[n][1] for n in names])
-    if bias is not None:
-        target_mean = target_mean + np.nan_to_num(bias[0][cols])
-        target_sd = np.maximum(target_sd + np.nan_to_num(bias[1][cols]), 0.25 * target_sd)
     fit = fit_moments(
         emulator,
         base,
