@@ -50,6 +50,13 @@ WORKER_DIED = re.compile(r"^the dry-run's worker process died \(killed by SIGKIL
 CTRL_C = "interrupted by the experimenter (Ctrl-C)"
 
 
+def interruptible() -> None:
+    """In the child: SIGINT as at a terminal. A shell that starts pytest in the background
+    without job control leaves SIGINT ignored, every child inherits that, and Python keeps an
+    inherited SIG_IGN: the Ctrl-C these tests send would then do nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def rows(db: Path, sql: str, *args: Any) -> list[tuple[Any, ...]]:
     with sqlite3.connect(db, timeout=30) as conn:
         return conn.execute(sql, args).fetchall()
@@ -128,6 +135,7 @@ def driver(
     return subprocess.run(
         [sys.executable, "-c", DRIVER, factory, str(out), str(participants)],
         cwd=ROOT,
+        preexec_fn=interruptible,
         capture_output=True,
         text=True,
         timeout=timeout_s,
@@ -314,6 +322,7 @@ def test_ctrl_c_stores_the_attempts_in_flight_as_aborted(tmp_path: Path) -> None
     proc = subprocess.Popen(
         [sys.executable, "-c", DRIVER, "slow", str(out)],
         cwd=ROOT,
+        preexec_fn=interruptible,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -523,6 +532,7 @@ def test_interrupted_killed_and_resumed_dry_run_stores_the_same_samples(
         proc = subprocess.Popen(
             cli(out),
             cwd=ROOT,
+            preexec_fn=interruptible,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -559,6 +569,7 @@ def test_interrupted_killed_and_resumed_dry_run_stores_the_same_samples(
     proc = subprocess.Popen(
         resume,
         cwd=ROOT,
+        preexec_fn=interruptible,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         text=True,
@@ -590,6 +601,7 @@ def test_interrupted_killed_and_resumed_dry_run_stores_the_same_samples(
     proc = subprocess.Popen(
         resume,
         cwd=ROOT,
+        preexec_fn=interruptible,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
