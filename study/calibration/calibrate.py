@@ -64,10 +64,14 @@ _REFINE_PARTICIPANTS = 32
 _ASSIST_REFINE_PARTICIPANTS = 12
 #: a trait's step in the refinement's finite differences, as a share of its range
 _REFINE_STEP = 0.15
-#: Gauss-Newton steps of the refinement
-_REFINE_STEPS = 2
+#: Gauss-Newton steps of the refinement: the first brings the cost to about the number of
+#: statistics matched, its noise floor; in the recorded runs a second one was worse in 5 of 6
+#: (benchmarks/RESULTS.md) and chased the cohorts' noise
+_REFINE_STEPS = 1
 #: the refinement's correlations between statistics are shrunk this share toward none
 _REFINE_CORR_SHRINK = 0.3
+#: bootstrap replicates behind the refinement's standard errors (`_bootstrap_se`)
+_BOOTSTRAP = 400
 
 Progress = Callable[[str, int], Callable[[int], None]]
 """``progress(what, total)`` returns the callback that advances a bar by n."""
@@ -274,20 +278,18 @@ def calibrate_pilot(
     if assisted:
         paired = assistance_statistics(assisted)
         _, observed_a, counts_a = participant_means(rows, paired)
-        # The base population's SDs: the SDs of paired statistics are mostly the noise of
-        # two methods' trials and do not tell the traits' spread.
-        stage.fit_sd = False
+        # The base population's SDs (fit_sd=False): the SDs of paired statistics are mostly
+        # the noise of two methods' trials and do not tell the traits' spread.
         population, assist_emulator = stage.fit(
             population, [DIRECT, *assisted], ASSIST_TRAITS, paired, observed_a, counts_a,
-            rounds=1,
+            rounds=1, fit_sd=False,
         )  # fmt: skip
-        # Refined as the DC traits are, with a smaller cohort and one step: every assisted
-        # trial costs what NG's do.
+        # Refined as the DC traits are, with a smaller cohort: every assisted trial costs
+        # what NG's do.
         population, refinement = refine(
             pf, population, ASSIST_TRAITS, [DIRECT, *assisted], environments, paired,
             *_target(observed_a), sets=sets, seed=seed + 1, workers=workers, progress=progress,
             bounds=Box.of(base, ASSIST_TRAITS), participants=_ASSIST_REFINE_PARTICIPANTS,
-            steps=1,
         )  # fmt: skip
         stage.trials += refinement.trials
         refinements.append(refinement)
@@ -330,8 +332,6 @@ class _Stage:
     progress: Progress
     trials: int = 0
     rounds_run: int = 0
-    #: whether the moment fits fit an SD factor (else the base population's SDs)
-    fit_sd: bool = True
 
     def fit(
         self,
@@ -343,8 +343,10 @@ class _Stage:
         counts: np.ndarray,
         *,
         rounds: int,
+        fit_sd: bool = True,
     ) -> tuple[PopulationSpec, Emulator]:
-        """``rounds`` designs, the first over the whole box, each next over the last fit's."""
+        """``rounds`` designs, the first over the whole box, each next over the last fit's;
+        ``fit_sd``: whether the moment fits fit an SD factor (else the base population's SDs)."""
         d = len(names)
         npts = self.points if self.points is not None else design_points(d)
         if npts < n_features(d) + 5:
@@ -380,7 +382,7 @@ class _Stage:
                 observed,
                 counts,
                 seed=self.seed,
-                fit_sd=self.fit_sd,
+                fit_sd=fit_sd,
             )
             population = fit.population
         assert emulator is not None
@@ -396,7 +398,7 @@ class Refinement:
     path: list[tuple[list[float], float]]
     trials: int
     #: per trait, the standard error of its mean that the target's noise and the cohort's
-    #: leave (Gauss-Newton: the inverse of the whitened Jacobian's normal matrix), trait units
+    #: leave, the slopes' included (`_bootstrap_se`), trait units
     se: list[float] = field(default_factory=list)
     #: statistics matched (with finite slopes and targets)
     matched: int = 0
@@ -455,7 +457,9 @@ def refine(
     the cohort's own, combined) and whitened by the cohort's correlation
     between statistics; the cohort is simulated there, and again for
     `_REFINE_STEPS` steps; the means with the lowest cost are kept. The
-    population's SDs are not changed.
+    population's SDs are not changed. Each mean's standard error comes from
+    a bootstrap of the first step over the cohort's participants and the
+    target's noise (`_bootstrap_se`).
     """
     from scipy.optimize import lsq_linear
 
@@ -528,7 +532,10 @@ def refine(
     path = [(mu.tolist(), cost(m0))]
     best_mu, best_cost, m = mu, path[0][1], m0
     a = whiten @ jac[ok]
-    se_mu = np.sqrt(np.clip(np.diag(np.linalg.pinv(a.T @ a)), 0.0, None))
+    se_mu = _bootstrap_se(
+        [r[2][:, ok] for r in results], step, target_mean[ok], target_se[ok], corr, whiten,
+        (lo - mu, hi - mu), seed,
+    )  # fmt: skip
     for k in range(steps):
         b = whiten @ (target_mean[ok] - m[ok])
         res = lsq_linear(a, b, bounds=(lo - best_mu, hi - best_mu))
@@ -545,6 +552,55 @@ def refine(
     }
     refinement = Refinement(names, path, trials, se_mu.tolist(), int(ok.sum()))
     return replace(population, **changes), refinement
+
+
+def _bootstrap_se(
+    per_point: Sequence[np.ndarray],
+    step: np.ndarray,
+    target_mean: np.ndarray,
+    target_se: np.ndarray,
+    corr: np.ndarray,
+    whiten: np.ndarray,
+    bounds: tuple[np.ndarray, np.ndarray],
+    seed: int,
+) -> np.ndarray:
+    """The standard error of each mean `refine` finds, by a bootstrap of its linearised step.
+
+    ``per_point[0]`` holds the cohort's participants' means (P, K) at the
+    start, ``per_point[1 + j]`` with trait j stepped by ``step[j]``. Each of
+    `_BOOTSTRAP` replicates resamples the cohort's antithetic pairs (the
+    same participants at every point, so that whatever the common random
+    numbers share stays shared and whatever a trait's change scrambles, a
+    simulation that reacts chaotically, shows in the slopes), draws the
+    target from its standard errors and correlations, and solves the
+    step within ``bounds``; the SD of the solutions is the standard error.
+    The slopes' noise is in it: an SE from the slopes alone (the inverse of
+    the Gauss-Newton normal matrix) takes noisy slopes at their word and
+    can be several times too small.
+    """
+    from scipy.optimize import lsq_linear
+
+    rng = np.random.default_rng([seed, 17])
+    n = per_point[0].shape[0]
+    half = (n + 1) // 2
+    chol = np.linalg.cholesky(corr)
+    solutions = []
+    for _ in range(_BOOTSTRAP):
+        pairs = rng.integers(0, half, half)
+        rows = np.concatenate([pairs, pairs + half])
+        rows = rows[rows < n]
+        with np.errstate(all="ignore"):
+            m = [np.nanmean(p[rows], axis=0) for p in per_point]
+        jac = np.column_stack([(m[j + 1] - m[0]) / step[j] for j in range(len(step))])
+        target = target_mean + target_se * (chol @ rng.standard_normal(len(target_mean)))
+        if not (np.all(np.isfinite(jac)) and np.all(np.isfinite(m[0]))):
+            continue
+        solutions.append(lsq_linear(whiten @ jac, whiten @ (target - m[0]), bounds=bounds).x)
+    if len(solutions) < 2:
+        return np.full(len(step), np.nan)
+    # A bootstrap's variance of a mean of h units is (h - 1) / h of the mean's: undone here,
+    # it matters with the 6 pairs of the assistance stage's cohort.
+    return np.asarray(np.std(solutions, axis=0, ddof=1) * math.sqrt(half / max(half - 1, 1)))
 
 
 def base_with(

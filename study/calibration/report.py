@@ -143,10 +143,19 @@ def report_markdown(cal: Calibration) -> str:
     if se:
         out += [
             "± is the standard error of a mean that the noise of the fitted-to data and of the"
-            " cohorts leaves, from the cohorts' slopes: a trait whose error is a large share of"
-            " its range is one these data barely tell.",
+            " cohorts leaves (a bootstrap over the cohorts' participants and the fitted-to"
+            " data's noise, the slopes' noise included): a trait whose error is a large share"
+            " of its range is one these data barely tell.",
             "",
         ]
+        if any(n in ASSIST_TRAITS for n in se):
+            out += [
+                "The standard errors of the traits of assistance understate their uncertainty"
+                " when a few participants' assisted trials are much longer than the rest or"
+                " time out: in the recorded parameter-recovery runs their fits were 3 to 4 of"
+                " them off (benchmarks/RESULTS.md, parameter recovery).",
+                "",
+            ]
     out += ["| trait | mean | ± | sd | min | max |", "|:--|--:|--:|--:|--:|--:|"]
     for name in cal.fitted:
         d = getattr(cal.population, name)

@@ -381,39 +381,47 @@ def _fake_simulate(pf, trials, *, workers=1, progress=None):
     out = []
     for trial in trials:
         noise = np.random.default_rng(list(trial.seed)).normal(0.0, 1.0, 3)
-        tr = trial.traits
-        out.append(
-            {
-                "duration_s": 30.0 - 200.0 * tr.preferred_speed_m_s + 0.5 * noise[0],
-                "travel_cm": 70.0 + 300.0 * tr.obstacle_margin_m + 2.0 * noise[1],
-                "proximity_cm": 90.0 * tr.obstacle_margin_m + 0.2 * noise[2],
-            }
-        )
+        out.append(_linear_statistics(trial.traits, noise))
         if progress is not None:
             progress(1)
     return out
 
 
-def test_refine_recovers_the_means_of_a_known_linear_simulation(monkeypatch) -> None:
-    from study.calibration import calibrate as C
-    from study.calibration.fit import Box, Statistic
-    from study.config.protocol import load_protocol
+def _linear_statistics(tr, noise) -> dict[str, float]:
+    return {
+        "duration_s": 30.0 - 200.0 * tr.preferred_speed_m_s + 0.5 * noise[0],
+        "travel_cm": 70.0 + 300.0 * tr.obstacle_margin_m + 2.0 * noise[1],
+        "proximity_cm": 90.0 * tr.obstacle_margin_m + 0.2 * noise[2],
+    }
 
-    monkeypatch.setattr(C, "simulate", _fake_simulate)
-    pf = load_protocol(REPO / "protocols" / "ngsc_2020.toml")
+
+def _linear_problem(pf):
+    """(traits, statistics, their targets' SEs, start population) of the linear simulation:
+    speed 0.06 and margin 0.035 at the start; narrow SDs, so that the bounds do not move the
+    cohort's means away from the population's (`test_crn_values_follow_the_sampler` has that)."""
+    from study.calibration.fit import Statistic
+
     names = ("preferred_speed_m_s", "obstacle_margin_m")
     statistics = [Statistic("DC", n) for n in ("duration_s", "travel_cm", "proximity_cm")]
-    true_speed, true_margin = 0.05, 0.03
-    target = np.array([30 - 200 * true_speed, 70 + 300 * true_margin, 90 * true_margin])
-    se = np.array([0.05, 0.2, 0.02])
-    # Speed 0.06, margin 0.035: off the truth; narrow SDs, so that the bounds do not move the
-    # cohort's means away from the population's (`test_crn_values_follow_the_sampler` has that).
     base = pf.population
     start = replace(
         base,
         preferred_speed_m_s=replace(base.preferred_speed_m_s, sd=0.001),
         obstacle_margin_m=replace(base.obstacle_margin_m, sd=0.001),
     )
+    return names, statistics, np.array([0.05, 0.2, 0.02]), start
+
+
+def test_refine_recovers_the_means_of_a_known_linear_simulation(monkeypatch) -> None:
+    from study.calibration import calibrate as C
+    from study.calibration.fit import Box
+    from study.config.protocol import load_protocol
+
+    monkeypatch.setattr(C, "simulate", _fake_simulate)
+    pf = load_protocol(REPO / "protocols" / "ngsc_2020.toml")
+    names, statistics, se, start = _linear_problem(pf)
+    true_speed, true_margin = 0.05, 0.03
+    target = np.array([30 - 200 * true_speed, 70 + 300 * true_margin, 90 * true_margin])
     pop, ref = C.refine(
         pf, start, names, ["DC"], ["E1", "E2"], statistics, target, se, sets=1, seed=3,
         workers=1, progress=lambda what, n: (lambda k: None), bounds=Box.of(start, names),
@@ -428,9 +436,10 @@ def test_refine_recovers_the_means_of_a_known_linear_simulation(monkeypatch) -> 
     assert ref.path[-1][1] < ref.path[0][1] / 100
     assert ref.trials == (1 + 2 + 2) * 8 * 2
     assert ref.matched == 3
-    # The reported SE is the target's noise (0.05 s) and the cohort's own (SD about 0.4 s over
-    # 8 people) through the slope, 200 s per (m/s).
-    assert ref.se[0] == pytest.approx(math.hypot(0.05, 0.4 / math.sqrt(8)) / 200, rel=0.25)
+    # The reported SE is the target's noise (0.05 s) and the cohort's own (0.5 s a trial, 16
+    # trials) through the slope, 200 s per (m/s): with common random numbers that hold, the
+    # slopes have no noise of their own.
+    assert ref.se[0] == pytest.approx(math.hypot(0.05, 0.5 / math.sqrt(16)) / 200, rel=0.25)
     # A target no population in the bounds reaches ends at the bound.
     pop, _ = C.refine(
         pf, start, names, ["DC"], ["E1"], statistics, target + np.array([-50.0, 0, 0]), se,
@@ -438,6 +447,49 @@ def test_refine_recovers_the_means_of_a_known_linear_simulation(monkeypatch) -> 
         bounds=Box.of(start, names), participants=4, steps=1,
     )  # fmt: skip
     assert pop.preferred_speed_m_s.mean == pytest.approx(start.preferred_speed_m_s.max)
+
+
+def _chaotic_simulate(pf, trials, *, workers=1, progress=None):
+    """`_fake_simulate` whose noise also changes with the traits: a simulation in which a change
+    of a trait sends a trial another way, so common random numbers do not cancel its noise."""
+    out = []
+    for trial in trials:
+        tr = trial.traits
+        keys = [int(v * 1e9) % 2**31 for v in (tr.preferred_speed_m_s, tr.obstacle_margin_m)]
+        noise = np.random.default_rng([*trial.seed, *keys]).normal(0.0, 1.0, 3)
+        out.append(_linear_statistics(tr, noise))
+    return out
+
+
+def test_refine_standard_errors_are_the_spread_of_its_estimates(monkeypatch) -> None:
+    # 40 pilots (the target drawn from its SEs) each calibrated on its own cohort of 16 from
+    # a simulation whose noise a trait's step scrambles: the slopes are noisy, and the SE
+    # `refine` reports must be the estimates' spread (within its Monte Carlo error, about
+    # 11 % over 40), not the half of it that the slopes taken at their word give.
+    from study.calibration import calibrate as C
+    from study.calibration.fit import Box
+    from study.config.protocol import load_protocol
+
+    monkeypatch.setattr(C, "simulate", _chaotic_simulate)
+    pf = load_protocol(REPO / "protocols" / "ngsc_2020.toml")
+    names, statistics, se, start = _linear_problem(pf)
+    truth = np.array([30 - 200 * 0.05, 70 + 300 * 0.03, 90 * 0.03])
+    rng = np.random.default_rng(5)
+    estimates, reported = [], []
+    for seed in range(40):
+        target = truth + se * rng.standard_normal(3)
+        pop, ref = C.refine(
+            pf, start, names, ["DC"], ["E1", "E2"], statistics, target, se, sets=1, seed=seed,
+            workers=1, progress=lambda what, n: (lambda k: None), bounds=Box.of(start, names),
+            participants=16, steps=1,
+        )  # fmt: skip
+        estimates.append([pop.preferred_speed_m_s.mean, pop.obstacle_margin_m.mean])
+        reported.append(ref.se)
+    spread = np.std(estimates, axis=0, ddof=1)
+    ratio = np.mean(reported, axis=0) / spread
+    assert np.all((ratio > 0.7) & (ratio < 1.4)), (ratio, spread)
+    # the slopes' own SE (inverse normal matrix, no slope noise) is well below the spread
+    assert math.hypot(0.05, 0.5 / math.sqrt(32)) / 200 < 0.75 * spread[0]
 
 
 @pytest.mark.parametrize(

@@ -36,20 +36,18 @@ PAPER = Path(__file__).resolve().parents[2] / "protocols" / "ngsc_2020.toml"
 #: the true mean) or ("box", share of the width of the trait's range in the default
 #: population), or 3 of the standard errors the calibration reports for the trait (in the
 #: population file), whichever is wider: the calibration says how well the data tell each
-#: trait, and that must hold too. 15 % (the issue's example) for every trait but two, which
-#: the recorded runs missed it for: border following and overshoot in the fast population
-#: (17 %: the path-lengthening traits, wandering, edge following, approach spread and
-#: overshoot, move the statistics alike), so 20 %; and the traits of assistance, fitted given
-#: the DC traits' errors (26 % and 31 % off in the recorded run), 35 %: weaker than the issue
-#: asks. The recorded runs are in benchmarks/RESULTS.md.
+#: trait, and that must hold too. 15 % (the issue's example) for every trait but the two of
+#: assistance, which are fitted given the DC traits' errors and came back 26 % and 31 % of
+#: their ranges off (over 4 of their standard errors) in the recorded run, so 35 %: weaker
+#: than the issue asks. The recorded runs are in benchmarks/RESULTS.md.
 TOLERANCE: dict[str, tuple[str, float]] = {
     "preferred_speed_m_s": ("relative", 0.15),
     "start_hesitation_s": ("relative", 0.15),
     "obstacle_margin_m": ("box", 0.15),
     "wander_sd_rad": ("box", 0.15),
-    "border_following_probability": ("box", 0.20),
+    "border_following_probability": ("box", 0.15),
     "approach_spread_rad": ("box", 0.15),
-    "overshoot_fraction": ("box", 0.20),
+    "overshoot_fraction": ("box", 0.15),
     "camera_caution": ("box", 0.15),
     "assistance_response": ("box", 0.35),
     "goal_fight_gain": ("box", 0.35),

@@ -57,6 +57,24 @@ def interruptible() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+def start(
+    command: list[str], *, quiet: bool = False, session: bool = False
+) -> subprocess.Popen[str]:
+    """``command`` started from the repository, SIGINT as at a terminal (`interruptible`);
+    its output piped (or discarded if ``quiet``), in a session of its own if ``session`` (so
+    that a test can kill its whole group)."""
+    out = subprocess.DEVNULL if quiet else subprocess.PIPE
+    return subprocess.Popen(
+        command,
+        cwd=ROOT,
+        preexec_fn=interruptible,
+        stdout=out,
+        stderr=out,
+        text=True,
+        start_new_session=session,
+    )
+
+
 def rows(db: Path, sql: str, *args: Any) -> list[tuple[Any, ...]]:
     with sqlite3.connect(db, timeout=30) as conn:
         return conn.execute(sql, args).fetchall()
@@ -319,14 +337,7 @@ def test_ctrl_c_stores_the_attempts_in_flight_as_aborted(tmp_path: Path) -> None
     """SIGINT to the dry-run's process alone (`kill -INT`): its workers store their attempts."""
     out = tmp_path / "dry"
     db = out / "study.db"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", DRIVER, "slow", str(out)],
-        cwd=ROOT,
-        preexec_fn=interruptible,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = start([sys.executable, "-c", DRIVER, "slow", str(out)])
     try:
         # both workers mid-trial (a synthetic trial takes a second or two here)
         running = wait_for(
@@ -529,15 +540,7 @@ def test_interrupted_killed_and_resumed_dry_run_stores_the_same_samples(
     interrupted: list[tuple[Any, ...]] = []
     for _ in range(5):
         before = completed(db)
-        proc = subprocess.Popen(
-            cli(out),
-            cwd=ROOT,
-            preexec_fn=interruptible,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
+        proc = start(cli(out), session=True)
         try:
             wait_for(
                 "8 trials completed and one running",
@@ -566,15 +569,7 @@ def test_interrupted_killed_and_resumed_dry_run_stores_the_same_samples(
     kept = rows(db, "SELECT id, ended_at, n_samples FROM trials WHERE status = 'completed'")
 
     # 2. the resume command, then SIGKILL of the dry-run's process alone: its workers go too
-    proc = subprocess.Popen(
-        resume,
-        cwd=ROOT,
-        preexec_fn=interruptible,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        start_new_session=True,
-    )
+    proc = start(resume, quiet=True, session=True)
     try:
         before = completed(db)
         wait_for(
@@ -598,15 +593,7 @@ def test_interrupted_killed_and_resumed_dry_run_stores_the_same_samples(
             proc.wait()
 
     # 3. resume again, and kill one worker mid-trial (as the out-of-memory killer would)
-    proc = subprocess.Popen(
-        resume,
-        cwd=ROOT,
-        preexec_fn=interruptible,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
+    proc = start(resume, session=True)
     try:
         trial_id, pid = kill_a_worker_mid_trial(db, proc, timeout_s=300)
         stdout, err = proc.communicate(timeout=600)

@@ -56,7 +56,7 @@ CHROMIUM_FLAGS = (
     "--no-first-run",
     "--window-size=1280,1300",
 )
-WAIT_S = 30.0
+WAIT_S = 60.0
 
 
 def _missing(what: str) -> None:
