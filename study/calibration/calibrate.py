@@ -42,6 +42,7 @@ from study.calibration.fit import (
     local_box,
     n_features,
     participant_means,
+    shrunk_correlation,
     statistics_for,
     traits_for,
     truncated_draws,
@@ -151,8 +152,21 @@ def _check_cohort(
 ) -> list[SimTrial]:
     rng = np.random.default_rng([seed, 11])
     people = population.sample_many(participants, rng)
+    return _trials(people, methods, environments, sets, seed, 1000)
+
+
+def _trials(
+    people: Sequence[ParticipantTraits],
+    methods: Sequence[str],
+    environments: Sequence[str],
+    sets: int,
+    seed: int,
+    first: int,
+) -> list[SimTrial]:
+    """Each person's trials of every method, environment and set; person p's trial seeds
+    are (seed, first + p, method, environment, set)."""
     return [
-        SimTrial(person, method, env, (seed, 1000 + p, m, e, s))
+        SimTrial(person, method, env, (seed, first + p, m, e, s))
         for p, person in enumerate(people)
         for m, method in enumerate(methods)
         for e, env in enumerate(environments)
@@ -470,19 +484,17 @@ def refine(
     trials = 0
 
     def cohort(mu: np.ndarray) -> list[SimTrial]:
-        trials = []
-        for i, person in enumerate(people):
-            values = {
-                n: _crn_value(dists[j], float(mu[j]), float(z[i, j])) for j, n in enumerate(names)
-            }
-            traits = replace(person, **values)
-            trials += [
-                SimTrial(traits, method, env, (seed, 3000 + i, m, e, k))
-                for m, method in enumerate(methods)
-                for e, env in enumerate(environments)
-                for k in range(sets)
-            ]
-        return trials
+        at_mu = [
+            replace(
+                person,
+                **{
+                    n: _crn_value(dists[j], float(mu[j]), float(z[i, j]))
+                    for j, n in enumerate(names)
+                },
+            )
+            for i, person in enumerate(people)
+        ]
+        return _trials(at_mu, methods, environments, sets, seed, 3000)
 
     def moments(
         points: list[np.ndarray], label: str
@@ -518,11 +530,7 @@ def refine(
     rows = per0[:, ok]
     rows = rows[np.all(np.isfinite(rows), axis=1)]
     if len(rows) > 2:
-        with np.errstate(all="ignore"):
-            c = np.corrcoef(rows, rowvar=False)
-        c = np.where(np.isfinite(c), c, 0.0)
-        corr = (1.0 - _REFINE_CORR_SHRINK) * c + _REFINE_CORR_SHRINK * corr
-        np.fill_diagonal(corr, 1.0)
+        corr = shrunk_correlation(rows, _REFINE_CORR_SHRINK)
     whiten = np.linalg.inv(np.linalg.cholesky(corr)) / se[None, :]
 
     def cost(m: np.ndarray) -> float:

@@ -291,6 +291,17 @@ def fit_emulator(
     return Emulator(box, statistics, coef, scale, r2, trials_per_point, _correlation(residuals))
 
 
+def shrunk_correlation(rows: FloatArray, shrink: float) -> FloatArray:
+    """The correlation between the columns of ``rows`` (undefined ones 0), shrunk ``shrink``
+    toward none, its diagonal 1."""
+    with np.errstate(all="ignore"):
+        c = np.atleast_2d(np.corrcoef(rows, rowvar=False))
+    c = np.where(np.isfinite(c), c, 0.0)
+    c = (1.0 - shrink) * c + shrink * np.eye(c.shape[0])
+    np.fill_diagonal(c, 1.0)
+    return np.asarray(c, dtype=float)
+
+
 def _correlation(residuals: FloatArray) -> FloatArray:
     """The residuals' correlation matrix, pairwise over the rows where both are finite,
     shrunk `_CORR_SHRINK` toward the identity and made positive definite."""
@@ -672,10 +683,7 @@ def fit_moments(
         logf = fit_sds(u, logf)
         u = fit_means(logf, [u])
     if len(cols) > 1:
-        corr = np.corrcoef(cohort(np.concatenate([u, logf])), rowvar=False)
-        corr = np.where(np.isfinite(corr), corr, 0.0)
-        corr = (1.0 - _CORR_SHRINK) * corr + _CORR_SHRINK * np.eye(len(cols))
-        np.fill_diagonal(corr, 1.0)
+        corr = shrunk_correlation(cohort(np.concatenate([u, logf])), _CORR_SHRINK)
         whiten = np.linalg.inv(np.linalg.cholesky(corr))
         u = fit_means(logf, [u, centre])
         for _ in range(rounds):
