@@ -98,17 +98,21 @@ every other draw where it was.
   the effort loop's own limit; motion that agrees and is fast enough lets
   effort fall back toward 1 faster. Users fight assistance that takes them
   elsewhere (the paper, Section VIII; Dragan & Srinivasa 2013).
-- **Fighting a wrong goal.** A sideways drift of the seen motion toward
-  another object (one ahead, on the side it drifts to), or away from the
-  goal it heads for, that goes on for a few tenths of a second
-  (`_FIGHT_ONSET_S`) is corrected up to (1 + ``goal_fight_gain``) times
-  harder, beyond the usual limit of a correction, and the correction then
-  adds to the stick's deflection instead of only turning it: the paper's
+- **Fighting a wrong goal.** A sideways drag toward another object (one
+  ahead, on the side it drags to), or away from the goal it heads for,
+  that goes on for a few tenths of a second (`_FIGHT_ONSET_S`) is
+  corrected up to (1 + ``goal_fight_gain``) times harder, beyond the usual
+  limit of a correction, and the correction then adds to the stick's
+  deflection instead of only turning it: the paper's
   "exaggerated opposing command to fight off the autonomous robot
   actions". Its loop is then faster than a stable one, so the fight
-  wobbles (the paper's "noisy trajectories ... near the objects"). It
-  judges by the objects and the gripper's motion on the screen, never by
-  what the robot believes.
+  wobbles (the paper's "noisy trajectories ... near the objects"). A drag
+  is what the robot adds to the participant's own push: the gripper's seen
+  motion less the stick of the steps that moved it (an efference copy;
+  Wolpert, Ghahramani & Jordan 1995), averaged over `_DRAG_WATCH_S`. Its
+  own wandering and corrections are not a drag, so under direct control it
+  has nothing to fight. It judges by the objects and the gripper's motion
+  on the screen and by its own stick, never by what the robot believes.
 - **Caution near the pole, through the camera.** It slows down by up to
   ``camera_caution`` as the gap between gripper and pole looks smaller on
   the screen, from `_CAUTION_RANGE_M` in. How long a gap looks comes from the
@@ -263,6 +267,9 @@ _FIGHT_AWAY_SIN = math.sin(math.radians(10.0))
 _FIGHT_HEADING_COS = math.cos(math.radians(30.0))
 #: how long a drag must go on before it fights it in full (time constant)
 _FIGHT_ONSET_S = 0.3
+#: time constant (s) of its estimate of what the robot adds to its push (a drag is judged on
+#: it: one step's misjudged motion is not a drag)
+_DRAG_WATCH_S = 0.3
 #: step (m) of the finite differences of the camera's projection at the pole
 _SCREEN_STEP_M = 1e-3
 
@@ -516,6 +523,11 @@ class SimulatedParticipant:
         self._views: deque[ParticipantView] = deque([view])
         #: (time, unit direction x, y, speed) it intended since this goal, as far back as the views
         self._intents: deque[tuple[float, float, float, float]] = deque()
+        #: (time, vx, vy) of the stick it pushed, as far back as the views: what it knows it
+        #: asked for (its efference copy), whatever the robot then did
+        self._pushes: deque[tuple[float, float, float]] = deque()
+        #: what it judges the robot adds to its push (m/s, `_DRAG_WATCH_S`)
+        self._drag = (0.0, 0.0)
         bias = self.rng.normal(0.0, 1.0, 2) * tr.perception_bias_sd_m
         self._bias = (float(bias[0]), float(bias[1]))
         self._tolerance_m = tr.tolerance_m
@@ -668,6 +680,9 @@ class SimulatedParticipant:
         intents.append((t, ix, iy, speed))
         while intents and intents[0][0] < horizon:
             intents.popleft()
+        pushes = self._pushes
+        while pushes and pushes[0][0] < horizon:
+            pushes.popleft()
 
         if speed > 0.0:
             self._correct(seen, earlier, mvx, mvy, px, py, goal)
@@ -717,6 +732,7 @@ class SimulatedParticipant:
         roll = min(max(vx / vmax, -1.0), 1.0)
         pitch = min(max(vy / vmax, -1.0), 1.0)
         twist = min(max(wz / wmax, -1.0), 1.0)
+        self._pushes.append((t, roll * vmax, pitch * vmax))
         return SimulatedInput(roll, pitch, twist, trigger, roll * vmax, pitch * vmax, twist * wmax)
 
     def _mode(self, seen: ParticipantView) -> tuple[str, tuple[float, float] | None]:
@@ -972,10 +988,29 @@ class SimulatedParticipant:
         if fight_gain > 0.0 and goal is not None:
             # A drag toward another object (or away from the goal) it fights
             # harder once it has seen it go on for a moment (its own wobbles
-            # pass sooner), and for a while after it stops seeing it.
-            drift = math.hypot(perp_x, perp_y)
-            if drift > _FIGHT_MIN_DRIFT * ref and self._misleading(
-                px, py, goal, perp_x / drift, perp_y / drift, ux, uy, seen
+            # pass sooner), and for a while after it stops seeing it. A drag is
+            # what the robot adds to what it pushed: the seen motion less the
+            # stick of the steps that made it (its efference copy), watched
+            # over `_DRAG_WATCH_S`, across the way. Its own wander and
+            # corrections are not a drag: under direct control there is
+            # nothing to fight.
+            made = round((seen.time_s - earlier.time_s) / dt)
+            kx = ky = 0.0
+            if made > 0:
+                pushes = self._pushes
+                i0 = bisect_left(pushes, earlier.time_s - 1e-9, key=_TIME_OF_INTENT)
+                i1 = bisect_right(pushes, seen.time_s - dt + 1e-9, key=_TIME_OF_INTENT)
+                for _, pvx, pvy in islice(pushes, i0, i1):
+                    kx, ky = kx + pvx, ky + pvy
+                kx, ky = mvx - kx / made, mvy - ky / made
+            a = dt / _DRAG_WATCH_S
+            kx = self._drag[0] + a * (kx - self._drag[0])
+            ky = self._drag[1] + a * (ky - self._drag[1])
+            self._drag = (kx, ky)
+            across = kx * uy - ky * ux
+            side = math.copysign(1.0, across)
+            if abs(across) > _FIGHT_MIN_DRIFT * ref and self._misleading(
+                px, py, goal, side * uy, -side * ux, ux, uy, seen
             ):
                 self._fight += dt / _FIGHT_ONSET_S * (1.0 - self._fight)
             else:

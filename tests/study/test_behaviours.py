@@ -407,3 +407,22 @@ def test_fighting_a_drag_toward_the_other_object_opposes_it_and_gets_there(trait
     assert on_opposing > 1.2 * off_opposing
     assert on_success >= off_success + 0.2
     assert on_distance < 0.7 * off_distance
+
+
+def test_under_direct_control_there_is_nothing_to_fight() -> None:
+    # The participant's own wandering, edge following, overshoot and approach directions
+    # make its path drift toward the other object at times; only what the robot adds to its
+    # push is a drag, so goal_fight_gain changes a direct-control path little (a drift of the
+    # seen motion across the way, its own included, had it 27 % longer at 3).
+    own = {
+        "wander_sd_rad": 0.35,
+        "border_following_probability": 0.45,
+        "overshoot_fraction": 0.45,
+        "approach_spread_rad": 0.5,
+    }
+    environments = ("E1", "E2", "E3", "E4")
+    calm = trials(with_only(**own), environments)
+    fighting = trials(with_only(**own, goal_fight_gain=3.0), environments)
+    assert all(r.success for _, r in fighting)
+    length = [np.mean([r.path_length_m for _, r in v]) for v in (calm, fighting)]
+    assert length[1] < 1.05 * length[0]
