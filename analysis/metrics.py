@@ -112,10 +112,11 @@ def obstacle_surface_distance_m(
     x_m: np.ndarray, y_m: np.ndarray, obstacle: Mapping[str, float]
 ) -> np.ndarray:
     """Return the distance (m) from each gripper centre to the cylinder obstacle's surface."""
-    return (
+    d = (
         np.hypot(np.asarray(x_m) - obstacle["x_m"], np.asarray(y_m) - obstacle["y_m"])
         - obstacle["radius_m"]
     )
+    return np.asarray(d)
 
 
 def cosine_distance_steps(

@@ -129,7 +129,8 @@ def signed_distance(points: ArrayLike, cylinder: Cylinder) -> FloatArray:
     Negative inside the cylinder. ``points`` has shape (..., 2); the result (...).
     """
     p = np.asarray(points, dtype=float)
-    return np.hypot(p[..., 0] - cylinder.x_m, p[..., 1] - cylinder.y_m) - cylinder.radius_m
+    d = np.hypot(p[..., 0] - cylinder.x_m, p[..., 1] - cylinder.y_m) - cylinder.radius_m
+    return np.asarray(d, dtype=float)
 
 
 def signed_distance_xy(x_m: float, y_m: float, cylinder: Cylinder) -> float:

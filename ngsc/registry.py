@@ -77,6 +77,10 @@ class ControllerPlugin:
     description: str = ""
     #: the built-in tables the method reads (documentation only)
     tables: tuple[str, ...] = ()
+    #: whether it assists toward a goal it predicts (NG, LB): the simulated participants'
+    #: traits of assistance are calibrated from the trials of such methods
+    #: (`study.calibration.fit.goal_methods`)
+    predicts_goal: bool = False
 
     def table_name(self, name: str) -> str:
         return self.table if self.table is not None else name.lower()
@@ -292,11 +296,13 @@ NATURAL_GRADIENT = ControllerPlugin(
     NaturalGradient,
     description="natural-gradient shared control (Algorithm 1): u along F^-1 a_h",
     tables=("fisher", "natural_gradient", "beliefs"),
+    predicts_goal=True,
 )
 LINEAR_BLENDING = ControllerPlugin(
     LinearBlending,
     description="linear blending (Dragan & Srinivasa, timid): u = (1-alpha) a_h + alpha a_r",
     tables=("beliefs", "blending"),
+    predicts_goal=True,
 )
 OBSTACLE_AVOIDANCE = ControllerPlugin(
     ObstacleAvoidance,

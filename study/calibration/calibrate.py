@@ -39,6 +39,7 @@ from study.calibration.fit import (
     fit_pilot_population,
     fit_table_one,
     fitted_distribution,
+    goal_methods,
     local_box,
     n_features,
     participant_means,
@@ -69,6 +70,10 @@ _REFINE_STEP = 0.15
 #: statistics matched, its noise floor; in the recorded runs a second one was worse in 5 of 6
 #: (benchmarks/RESULTS.md) and chased the cohorts' noise
 _REFINE_STEPS = 1
+#: ... and of the assistance stage's, the lowest cost kept: its cohorts are smaller and its
+#: first step fell short of the lowest cost in 2 of the 6 recorded and development runs
+#: (benchmarks/RESULTS.md); a second costs one cohort
+_ASSIST_REFINE_STEPS = 2
 #: the refinement's correlations between statistics are shrunk this share toward none
 _REFINE_CORR_SHRINK = 0.3
 #: bootstrap replicates behind the refinement's standard errors (`_bootstrap_se`)
@@ -285,10 +290,10 @@ def calibrate_pilot(
     stage.trials += refinement.trials
     refinements = [refinement]
     stages = [(dc_emulator, observed[:, dc_cols])]
-    # Stage 2, assistance: its two traits from the other methods' trials, each
-    # paired against the same participant's direct control, the DC traits drawn
-    # from the population stage 1 found.
-    assisted = [m for m in ran if m != DIRECT]
+    # Stage 2, assistance: its two traits from the trials of the methods that predict
+    # the goal (`goal_methods`), each paired against the same participant's direct
+    # control, the DC traits drawn from the population stage 1 found.
+    assisted = goal_methods(ran)
     if assisted:
         paired = assistance_statistics(assisted)
         _, observed_a, counts_a = participant_means(rows, paired)
@@ -304,6 +309,7 @@ def calibrate_pilot(
             pf, population, ASSIST_TRAITS, [DIRECT, *assisted], environments, paired,
             *_target(observed_a), sets=sets, seed=seed + 1, workers=workers, progress=progress,
             bounds=Box.of(base, ASSIST_TRAITS), participants=_ASSIST_REFINE_PARTICIPANTS,
+            steps=_ASSIST_REFINE_STEPS,
         )  # fmt: skip
         stage.trials += refinement.trials
         refinements.append(refinement)

@@ -89,7 +89,7 @@ DC_TRAITS: tuple[str, ...] = (
     "overshoot_fraction",
     "camera_caution",
 )
-#: traits that only show under assistance: fitted from the other methods' trials
+#: traits that only show under assistance: fitted from the trials of `goal_methods`
 ASSIST_TRAITS: tuple[str, ...] = ("assistance_response", "goal_fight_gain")
 #: the statistics of direct-control trials the fit matches
 DC_STATISTICS: tuple[str, ...] = (
@@ -189,14 +189,33 @@ def assistance_statistics(assisted: Sequence[str]) -> list[Statistic]:
     return out
 
 
+def goal_methods(methods: Sequence[str]) -> list[str]:
+    """The methods of ``methods`` whose trials the traits of assistance are fitted to: those
+    that assist toward a goal they predict (`ngsc.registry.ControllerPlugin.predicts_goal`;
+    NG and LB of the built-in ones).
+
+    Obstacle avoidance is not among them: it only bends the command near the
+    pole, and its trials barely move with either trait (measured:
+    benchmarks/RESULTS.md, parameter recovery) while they do move with the
+    clearance and caution the direct-control stage fitted, so its statistics
+    would pull the traits of assistance by those traits' errors. Its trials
+    stay in the calibration's check.
+    """
+    from ngsc.registry import method_registry
+
+    registry = method_registry()
+    return [m for m in methods if m != DIRECT and registry.get(m).plugin.predicts_goal]
+
+
 def traits_for(methods: Sequence[str]) -> tuple[str, ...]:
-    """The traits a pilot that ran ``methods`` can fit: DC's always, assistance's with others."""
+    """The traits a pilot that ran ``methods`` can fit: DC's always, assistance's with a
+    method that predicts the goal (`goal_methods`)."""
     if DIRECT not in methods:
         raise CalibrationError(
             f"calibration needs direct-control ({DIRECT}) trials; the pilot ran"
             f" {', '.join(methods)}"
         )
-    return DC_TRAITS + (ASSIST_TRAITS if any(m != DIRECT for m in methods) else ())
+    return DC_TRAITS + (ASSIST_TRAITS if goal_methods(methods) else ())
 
 
 def _features(u: FloatArray) -> FloatArray:
@@ -232,7 +251,7 @@ class Box:
         return cls(tuple(names), lo, hi)
 
     def to_unit(self, values: FloatArray) -> FloatArray:
-        return (np.asarray(values, dtype=float) - self.lo) / (self.hi - self.lo)
+        return np.asarray((np.asarray(values, dtype=float) - self.lo) / (self.hi - self.lo))
 
     def from_unit(self, u: FloatArray) -> FloatArray:
         clipped = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)

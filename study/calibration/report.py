@@ -150,10 +150,12 @@ def report_markdown(cal: Calibration) -> str:
         ]
         if any(n in ASSIST_TRAITS for n in se):
             out += [
-                "The standard errors of the traits of assistance understate their uncertainty"
-                " when a few participants' assisted trials are much longer than the rest or"
-                " time out: in the recorded parameter-recovery runs their fits were 3 to 4 of"
-                " them off (benchmarks/RESULTS.md, parameter recovery).",
+                "The standard errors of the traits of assistance can understate their"
+                " uncertainty: they take the direct-control traits as fitted, and a pilot of"
+                " 16 barely tells the two apart (both raise the disagreement with the"
+                " assistance). In the recorded parameter-recovery runs their fits were 14-20 %"
+                " of their ranges and 1.2 to 4.3 of these errors off (benchmarks/RESULTS.md,"
+                " parameter recovery).",
                 "",
             ]
     out += ["| trait | mean | ± | sd | min | max |", "|:--|--:|--:|--:|--:|--:|"]

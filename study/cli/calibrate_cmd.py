@@ -109,7 +109,8 @@ def calibrate(
     Gauss-Newton on simulated cohorts, which also gives each mean's standard
     error (study/calibration/fit.py, calibrate.py). Timeouts are left out, as
     in Table I. Direct control alone fits every trait that does not involve
-    assistance; the pilot's other methods fit the rest. Writes the
+    assistance; the pilot's methods that predict the goal (NG, LB) fit the
+    two that do (OA's trials are in the check only). Writes the
     population file for `study dry-run --population`, and beside it the
     fit's report (fitted vs calibrated simulation, per statistic), table and
     figure.

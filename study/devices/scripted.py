@@ -110,4 +110,6 @@ class GoalSeeker:
         side = np.sign(seg[0] * to_c[1] - seg[1] * to_c[0]) or 1.0
         ang = math.asin(min(1.0, r / dist_c))
         base = math.atan2(to_c[1], to_c[0]) - side * ang
-        return pos + dist_c * math.cos(ang) * np.array([math.cos(base), math.sin(base)])
+        return np.asarray(
+            pos + dist_c * math.cos(ang) * np.array([math.cos(base), math.sin(base)]), dtype=float
+        )

@@ -104,7 +104,8 @@ class Camera(StrictModel):
 
     def eye_world_m(self) -> FloatArray:
         """Where the camera is (world frame, metres)."""
-        return np.asarray(self.target_world_m, dtype=float) - self.distance_m * self.forward()
+        eye = np.asarray(self.target_world_m, dtype=float) - self.distance_m * self.forward()
+        return np.asarray(eye, dtype=float)
 
     def view_matrix(self) -> FloatArray:
         """The 4 x 4 world-to-camera matrix, as PyBullet's ``computeViewMatrixFromYawPitchRoll``.
@@ -171,4 +172,4 @@ def unproject(
     cam = np.array([x_ndc * t * (width_px / height_px) * depth_m, y_ndc * t * depth_m, -depth_m])
     m = camera.view_matrix()
     rot, trans = m[:3, :3], m[:3, 3]
-    return rot.T @ (cam - trans)
+    return np.asarray(rot.T @ (cam - trans), dtype=float)

@@ -380,11 +380,11 @@ def read_dashboard(
             first = int(row.first)
             next_index[row.participant_id] = min(next_index.get(row.participant_id, first), first)
     trials_of: dict[int, list[Any]] = defaultdict(list)
-    for row in live:
-        trials_of[row.participant_id].append(row)
+    for trial_row in live:
+        trials_of[trial_row.participant_id].append(trial_row)
     answered_of: dict[int, set[tuple[str, str]]] = defaultdict(set)
-    for row in answered_rows:
-        answered_of[row.participant_id].add((str(row.instrument), str(row.occasion)))
+    for answer in answered_rows:
+        answered_of[answer.participant_id].add((str(answer.instrument), str(answer.occasion)))
 
     participants = []
     for person in people:

@@ -375,6 +375,18 @@ def test_a_paired_statistic_is_each_participants_difference() -> None:
     assert str(stats[0]) == "LB-DC.travel_cm"
 
 
+def test_the_traits_of_assistance_come_from_the_methods_that_predict_the_goal() -> None:
+    from study.calibration.fit import ASSIST_TRAITS, DC_TRAITS, goal_methods, traits_for
+
+    assert goal_methods(["DC", "NG", "LB", "OA"]) == ["NG", "LB"]
+    assert traits_for(["DC", "NG", "LB", "OA"]) == DC_TRAITS + ASSIST_TRAITS
+    assert traits_for(["DC", "LB"]) == DC_TRAITS + ASSIST_TRAITS
+    # obstacle avoidance alone tells nothing of them: the DC traits only
+    assert traits_for(["DC", "OA"]) == DC_TRAITS
+    with pytest.raises(CalibrationError, match="direct-control"):
+        traits_for(["NG", "OA"])
+
+
 def _fake_simulate(pf, trials, *, workers=1, progress=None):
     """Statistics linear in two traits, plus noise fixed by each trial's seed (as a simulated
     trial's noise is): what `refine` must invert."""
