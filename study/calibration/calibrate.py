@@ -70,9 +70,9 @@ _REFINE_STEP = 0.15
 #: statistics matched, its noise floor; in the recorded runs a second one was worse in 5 of 6
 #: (benchmarks/RESULTS.md) and chased the cohorts' noise
 _REFINE_STEPS = 1
-#: ... and of the assistance stage's, the lowest cost kept: its cohorts are smaller and its
-#: first step fell short of the lowest cost in 2 of the 6 recorded and development runs
-#: (benchmarks/RESULTS.md); a second costs one cohort
+#: ... and of the assistance stage's, the lowest cost kept: its cohorts are smaller, and the
+#: second step was the lowest in 2 of the 5 recorded and development runs
+#: (benchmarks/RESULTS.md); it costs one cohort
 _ASSIST_REFINE_STEPS = 2
 #: the refinement's correlations between statistics are shrunk this share toward none
 _REFINE_CORR_SHRINK = 0.3
