@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import sqlite3
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -387,9 +388,15 @@ def test_the_heartbeat_writes_the_loop_rate(study) -> None:
     rec = Recorder()
     stop = threading.Event()
 
-    def fill() -> None:  # a loop recording at about 100 Hz
+    def fill() -> None:
+        # A loop recording at 100 Hz of wall time: each wake-up catches up to the samples
+        # the clock says are due, so a thread starved on a loaded machine (it woke at 6 Hz
+        # once, under two test processes and their workers on two cores) still records at
+        # the rate it stands for; the heartbeat's rate is what this test checks.
+        start = time.monotonic()
         while not stop.wait(0.01):
-            rec.samples.append(1)
+            due = int((time.monotonic() - start) * 100.0)
+            rec.samples.extend([1] * (due - len(rec.samples)))
 
     filler = threading.Thread(target=fill)
     filler.start()
@@ -397,7 +404,7 @@ def test_the_heartbeat_writes_the_loop_rate(study) -> None:
     board.trial(7, spec, 8, "E1", rec)
     try:
         deadline = threading.Event()
-        for _ in range(40):
+        for _ in range(100):
             row = answers.station_states(engine)[0]
             if row["rate_hz"] is not None:
                 break
@@ -407,7 +414,7 @@ def test_the_heartbeat_writes_the_loop_rate(study) -> None:
         stop.set()
         filler.join()
     assert row["state"] == "trial" and row["trial_id"] == 7 and row["environment"] == "E1"
-    assert 30 < row["rate_hz"] < 130  # about 100 Hz on a loaded machine
+    assert 30 < row["rate_hz"] < 130  # 100 Hz, the window's edges on a loaded machine
     engine.dispose()
 
 
