@@ -11,7 +11,8 @@ participants) within one between-participant SD of the original cohort's,
 and fitted traits that differ between the two populations as the known
 ones do. From every method (both populations), the traits of assistance
 must come back within their tolerance too, and every method's Table I
-near the original's (`ASSISTED_TABLE_ONE_SD`).
+within one SD of the original's (its check cohort has 48 participants:
+`EVERY_METHOD_CHECK`).
 """
 
 from __future__ import annotations
@@ -54,12 +55,11 @@ TOLERANCE: dict[str, tuple[str, float]] = {
     "assistance_response": ("box", 0.25),
     "goal_fight_gain": ("box", 0.25),
 }
-#: every method's Table I cells of the calibrated cohort within this many of the original's
-#: between-participant SDs (DC's within one, as from DC alone): in the recorded runs 31 of
-#: the 32 cells were within one, the fast population's OA cosine distance 1.4 SD off (0.18
-#: against 0.13 +- 0.04 x 1e-2: how often the path enters OA's zone, which the clearance and
-#: caution of the DC stage set)
-ASSISTED_TABLE_ONE_SD = 1.5
+#: participants of the every-method fits' check cohort: with the default 16 its own noise
+#: (a quarter of an SD in each mean) had the fast population's OA cosine distance 1.4 SD
+#: off in the recorded run (0.18 against 0.13 +- 0.04 x 1e-2), with 48 every cell of both
+#: populations was within 0.71 SD
+EVERY_METHOD_CHECK = 48
 
 KNOWN = {
     "slow_careful": {
@@ -118,13 +118,14 @@ def _cohort(name: str, folder: Path) -> Path:
     return folder / "cohort" / "study.db"
 
 
-def _calibrate(db: Path, out: Path, *methods: str) -> dict[str, dict[str, float]]:
-    """``study calibrate`` of ``db`` (only ``methods`` if given), its population's tables, each
-    fitted trait's with the standard error of its mean the file's comment gives (``se``)."""
+def _calibrate(db: Path, out: Path, *methods: str, check: int = 16) -> dict[str, dict[str, float]]:
+    """``study calibrate`` of ``db`` (only ``methods`` if given; a check cohort of ``check``),
+    its population's tables, each fitted trait's with the standard error of its mean the
+    file's comment gives (``se``)."""
     only = ["--methods", ",".join(methods)] if methods else []
     _run(
         "calibrate", "--db", str(db), "--out", str(out), *only, "--protocol", str(PAPER),
-        "--check-participants", "16",
+        "--check-participants", str(check),
     )  # fmt: skip
     text = out.read_text()
     population: dict[str, dict[str, float]] = tomllib.loads(text)["simulation"]["population"]
@@ -153,16 +154,15 @@ def _far(name: str, fitted: dict[str, dict[str, float]], traits: tuple[str, ...]
     return problems
 
 
-def _table_one_off(name: str, population: Path, assisted_sd: float = 1.0) -> list[str]:
-    """Table I statistics of the calibrated cohort more than one SD from the original's (more
-    than ``assisted_sd`` for the assisted methods)."""
+def _table_one_off(name: str, population: Path) -> list[str]:
+    """Table I statistics of the calibrated cohort more than one SD from the original's."""
     off = []
     for row in csv.DictReader(population.with_suffix(".csv").open()):
-        method, stat = row["statistic"].split(".", 1)
+        stat = row["statistic"].split(".", 1)[1]
         if stat not in ("duration_s", "travel_cm", "proximity_cm", "cosine_e2"):
             continue
         pilot, sim, sd = (float(row[k]) for k in ("pilot_mean", "simulated_mean", "pilot_sd"))
-        if abs(sim - pilot) > sd * (1.0 if method == "DC" else assisted_sd):
+        if abs(sim - pilot) > sd:
             off.append(f"{name} {row['statistic']}: {sim:.2f} vs {pilot:.2f} ± {sd:.2f}")
     return off
 
@@ -217,11 +217,11 @@ def _every_method_problems(
 def test_recovery_from_every_method(from_direct_control, name: str) -> None:
     # The traits without assistance come from the DC trials alone, whatever else the pilot
     # ran, so they are the DC-only fit's; the two traits of assistance (from NG's and LB's
-    # trials) come back within their tolerance, and the calibrated cohort's Table I is near
-    # the original's in every method (`ASSISTED_TABLE_ONE_SD`).
+    # trials) come back within their tolerance, and the calibrated cohort's Table I is within
+    # one SD of the original's in every method.
     direct, path = from_direct_control[name]
     db = path.parent / "cohort" / "study.db"
-    fitted = _calibrate(db, path.parent / "all.toml")
+    fitted = _calibrate(db, path.parent / "all.toml", check=EVERY_METHOD_CHECK)
     problems = _every_method_problems(name, fitted, direct)
-    problems += _table_one_off(name, path.parent / "all.toml", ASSISTED_TABLE_ONE_SD)
+    problems += _table_one_off(name, path.parent / "all.toml")
     assert not problems, problems
