@@ -66,6 +66,7 @@ from scipy.optimize import least_squares
 from scipy.special import ndtr, ndtri
 from scipy.stats import qmc
 
+from ngsc.registry import method_registry
 from ngsc.types import FloatArray
 from study.calibration.simulate import SimTrial, simulate
 from study.config.protocol import ProtocolFile
@@ -201,8 +202,6 @@ def goal_methods(methods: Sequence[str]) -> list[str]:
     would pull the traits of assistance by those traits' errors. Its trials
     stay in the calibration's check.
     """
-    from ngsc.registry import method_registry
-
     registry = method_registry()
     return [m for m in methods if m != DIRECT and registry.get(m).plugin.predicts_goal]
 

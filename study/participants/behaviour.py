@@ -280,9 +280,9 @@ _DRAWS_AHEAD = 64
 
 #: the stick at rest, as it is before the first input
 _RELEASED = SimulatedInput(0.0, 0.0, 0.0, False, 0.0, 0.0, 0.0)
-#: the times (s) the buffers of views and of intentions are ordered by
+#: the times (s) the buffers of views, of intentions and of pushes are ordered by
 _TIME_S = attrgetter("time_s")
-_TIME_OF_INTENT = itemgetter(0)
+_TIME_OF_ENTRY = itemgetter(0)
 
 
 def _segment_clearance(px: float, py: float, gx: float, gy: float, cx: float, cy: float) -> float:
@@ -963,8 +963,8 @@ class SimulatedParticipant:
         # The intentions that produced the motion it sees: those of the same
         # interval (the buffer is in time order, `act`).
         intents = self._intents
-        first = bisect_left(intents, earlier.time_s - 1e-9, key=_TIME_OF_INTENT)
-        end = bisect_right(intents, seen.time_s + 1e-9, key=_TIME_OF_INTENT)
+        first = bisect_left(intents, earlier.time_s - 1e-9, key=_TIME_OF_ENTRY)
+        end = bisect_right(intents, seen.time_s + 1e-9, key=_TIME_OF_ENTRY)
         count = end - first
         if count < 2:
             return
@@ -998,8 +998,8 @@ class SimulatedParticipant:
             kx = ky = 0.0
             if made > 0:
                 pushes = self._pushes
-                i0 = bisect_left(pushes, earlier.time_s - 1e-9, key=_TIME_OF_INTENT)
-                i1 = bisect_right(pushes, seen.time_s - dt + 1e-9, key=_TIME_OF_INTENT)
+                i0 = bisect_left(pushes, earlier.time_s - 1e-9, key=_TIME_OF_ENTRY)
+                i1 = bisect_right(pushes, seen.time_s - dt + 1e-9, key=_TIME_OF_ENTRY)
                 for _, pvx, pvy in islice(pushes, i0, i1):
                     kx, ky = kx + pvx, ky + pvy
                 kx, ky = mvx - kx / made, mvy - ky / made
