@@ -128,14 +128,21 @@ class _Study:
     def wait_page(
         self, request: Request, asked: pages.Asked, thanks: bool = False, delay_ms: int = 0
     ) -> Response:
-        heading, text = _RESTING_TEXT["thanks" if thanks else _resting(asked.station)]
+        resting = "thanks" if thanks else _resting(asked.station)
+        heading, text = _RESTING_TEXT[resting]
+        # the thanks page has a fingerprint of its own, so its poll always moves on to
+        # what is due now: with the resting one, a browser that followed the last
+        # answer's redirect after the session ended would keep "Thank you" for good
+        page_id = (
+            self.signer.page_id(asked.station.name, resting) if thanks else self.page_id(asked)
+        )
         return self.render(
             request,
             "station_wait.html",
             station=asked.station.name,
             heading=heading,
             text=text,
-            page_id=self.page_id(asked),
+            page_id=page_id,
             delay_ms=delay_ms,
         )
 

@@ -494,6 +494,31 @@ def test_a_waiting_page_changes_when_a_questionnaire_becomes_due(
     assert f'var page = "{asking}"' in client.get("/station/A").text
 
 
+def test_the_thanks_page_moves_on_even_when_the_session_ended_before_it_was_shown(
+    client: TestClient, study: Study
+) -> None:
+    """The last answer ends the session; a browser slow to follow the redirect sees it ended.
+
+    The thanks page's fingerprint is its own, so its poll always moves on to the
+    page due now: here the last page. (It once took the finished station's
+    fingerprint when fetched late, and stayed on "the next part will appear".)
+    """
+    engine = open_engine(study.db)
+    try:
+        for item in due(engine, study.pf, "P01"):  # its last answer given
+            submit(engine, study.pf, item, dict.fromkeys(TLX_ITEMS, 35), "browser")
+        assert due(engine, study.pf, "P01") == []
+        set_station(engine, "A", "finished", participant="P01")
+    finally:
+        engine.dispose()
+    thanks = client.get("/station/A/thanks").text
+    assert "Your answers are saved." in thanks
+    shown = re.search(r'var page = "([0-9a-f]{16})"', thanks)
+    assert shown is not None
+    assert client.get("/station/A/poll").json()["page"] != shown.group(1)
+    assert "That was the last part." in client.get("/station/A").text
+
+
 # ------------------------------------------------------------------ the dashboard
 
 

@@ -374,6 +374,14 @@ def test_a_participant_answers_in_the_browser_and_the_dashboard_follows_the_sess
                 "the last page once the session finished",
             )
             artefacts(browser, "participant-finished")
+            # a browser that follows the last answer's redirect only after the session ended
+            # (a loaded machine) is moved on from the thanks page all the same
+            browser.get(f"{base}/station/A/thanks")
+            _wait(
+                browser,
+                lambda d: "That was the last part." in d.find_element(By.TAG_NAME, "main").text,
+                "the last page from a thanks page shown after the session finished",
+            )
 
             browser.get(f"{base}/dashboard")
             _wait(browser, lambda d: "finished" in _text(d, "station-A"), "the finished station")
