@@ -110,7 +110,9 @@ def _cosine_distances(
             rows = conn.execute(
                 select(s.user_vx, s.user_vy, s.cmd_vx, s.cmd_vy).where(s.trial_id == trial_id)
             ).all()
-            values = np.array(rows, dtype=float).reshape(-1, 4)
+            # plain tuples: numpy probes each Row for the array protocols, and a Row's failed
+            # attribute lookups made this take 30 us per stored sample of the trial
+            values = np.array([tuple(r) for r in rows], dtype=float).reshape(-1, 4)
             out[trial_id] = cache[trial_id] = mean_cosine_distance(values[:, :2], values[:, 2:])
     return out
 
