@@ -188,7 +188,7 @@ def _replay_of(
             f"{label} is {trial.status} and has no samples: there is nothing to replay"
             " (replay a completed trial)"
         )
-    data = np.array(rows, dtype=float)
+    data = np.array([tuple(r) for r in rows], dtype=float)  # tuples: numpy probes a Row slowly
     t_s, pose, user, executed = data[:, 0], data[:, 1:4], data[:, 4:7], data[:, 7:10]
     specs = storage.environment_specs(session, study, protocol_hash)
     if trial.environment not in specs:
