@@ -74,6 +74,9 @@ _REFINE_STEPS = 1
 #: second step was the lowest in 2 of the 5 recorded and development runs
 #: (benchmarks/RESULTS.md); it costs one cohort
 _ASSIST_REFINE_STEPS = 2
+#: design rounds of the direct-control stage; the assistance stage's design seeds follow
+#: them, also when the direct-control traits are kept from an earlier fit
+_DC_ROUNDS = 2
 #: the refinement's correlations between statistics are shrunk this share toward none
 _REFINE_CORR_SHRINK = 0.3
 #: bootstrap replicates behind the refinement's standard errors (`_bootstrap_se`)
@@ -119,6 +122,8 @@ class Calibration:
     check_trials: int = 0
     #: the refinements of the means by simulated cohorts (`refine`), one per stage
     refinements: list[Refinement] = field(default_factory=list)
+    #: where the traits without assistance were kept from (an earlier fit), if not fitted
+    kept_from: str | None = None
 
 
 def _target(observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -231,18 +236,36 @@ def calibrate_pilot(
     workers: int = 1,
     progress: Progress = _no_progress,
     source: str | None = None,
+    direct_control: PopulationSpec | None = None,
+    direct_control_source: str | None = None,
 ) -> Calibration:
     """Fit a population to the pilot in ``url``; simulate trials with ``pf`` (module docstring).
 
     ``methods`` limits the methods used (e.g. ``["DC"]``); by default every
     method with completed trials. ``base`` is the population the unfitted
-    traits come from (default: ``pf``'s).
+    traits come from (default: ``pf``'s). ``direct_control``, a population
+    fitted earlier (e.g. to this pilot's direct control alone, named by
+    ``direct_control_source``), gives the traits without assistance: they are
+    kept, not fitted, and only the traits of assistance are (the
+    direct-control stage is skipped; the assistance stage is the one a whole
+    calibration runs, with the same seeds).
     """
     base = base if base is not None else pf.population
     records, _ = pilot_trials(url)
     if methods is not None:
         wanted = set(methods)
         records = [r for r in records if r.method in wanted]
+    scheduled = list(pf.protocol.design.methods)
+    if direct_control is not None and not goal_methods(
+        sorted({r.method for r in records} & set(scheduled))
+    ):
+        raise CalibrationError(
+            f"with the traits without assistance kept from {direct_control_source or 'a file'}"
+            " only the traits of assistance are left to fit, from the trials of a method that"
+            f" predicts the goal ({', '.join(goal_methods(scheduled))}); the pilot"
+            + (f" (--methods {','.join(methods)})" if methods is not None else "")
+            + " has none"
+        )
     dc_counts: dict[str, int] = {}
     for r in records:
         if r.method == DIRECT:
@@ -272,24 +295,32 @@ def calibrate_pilot(
     rows = _per_trial_rows(pf, records)
     codes, observed, counts = participant_means(rows, statistics)
 
-    # Stage 1, direct control: the traits that do not involve assistance, from DC trials.
-    dc_cols = [k for k, st in enumerate(statistics) if st.method == DIRECT]
     stage = _Stage(pf, environments, points, seed, workers, progress)
-    dc_statistics = [statistics[k] for k in dc_cols]
-    population, dc_emulator = stage.fit(
-        base, [DIRECT], DC_TRAITS, dc_statistics, observed[:, dc_cols], counts[:, dc_cols],
-        rounds=2,
-    )  # fmt: skip
-    # The emulator's means refined on simulated cohorts (its slopes are noisy).
     sets = max(1, round(float(np.median([dc_counts[p] for p in enough])) / len(environments)))
-    population, refinement = refine(
-        pf, population, DC_TRAITS, [DIRECT], environments, dc_statistics,
-        *_target(observed[:, dc_cols]), sets=sets, seed=seed, workers=workers,
-        progress=progress, bounds=Box.of(base, DC_TRAITS),
-    )  # fmt: skip
-    stage.trials += refinement.trials
-    refinements = [refinement]
-    stages = [(dc_emulator, observed[:, dc_cols])]
+    refinements: list[Refinement] = []
+    stages: list[tuple[Emulator, np.ndarray]] = []
+    if direct_control is not None:
+        # Stage 1 kept: the traits without assistance as the earlier fit found them.
+        population = replace(base, **{n: getattr(direct_control, n) for n in DC_TRAITS})
+        names = tuple(n for n in names if n not in DC_TRAITS)
+        stage.rounds_run = _DC_ROUNDS
+    else:
+        # Stage 1, direct control: the traits that do not involve assistance, from DC trials.
+        dc_cols = [k for k, st in enumerate(statistics) if st.method == DIRECT]
+        dc_statistics = [statistics[k] for k in dc_cols]
+        population, dc_emulator = stage.fit(
+            base, [DIRECT], DC_TRAITS, dc_statistics, observed[:, dc_cols], counts[:, dc_cols],
+            rounds=_DC_ROUNDS,
+        )  # fmt: skip
+        # The emulator's means refined on simulated cohorts (its slopes are noisy).
+        population, refinement = refine(
+            pf, population, DC_TRAITS, [DIRECT], environments, dc_statistics,
+            *_target(observed[:, dc_cols]), sets=sets, seed=seed, workers=workers,
+            progress=progress, bounds=Box.of(base, DC_TRAITS),
+        )  # fmt: skip
+        stage.trials += refinement.trials
+        refinements.append(refinement)
+        stages.append((dc_emulator, observed[:, dc_cols]))
     # Stage 2, assistance: its two traits from the trials of the methods that predict
     # the goal (`goal_methods`), each paired against the same participant's direct
     # control, the DC traits drawn from the population stage 1 found.
@@ -336,6 +367,7 @@ def calibrate_pilot(
         design_trials=stage.trials,
         check_trials=len(check),
         refinements=refinements,
+        kept_from=None if direct_control is None else (direct_control_source or "a file"),
     )
 
 

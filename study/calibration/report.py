@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from study.calibration.calibrate import Calibration
-from study.calibration.fit import ASSIST_TRAITS
+from study.calibration.fit import ASSIST_TRAITS, DC_TRAITS
 from study.participants.traits import PopulationSpec
 
 
@@ -32,6 +32,11 @@ def population_toml(cal: Calibration) -> str:
         f"# Simulated participants calibrated by `study calibrate` from {cal.source}",
         f"# (methods {', '.join(cal.methods)}).",
         f"# Fitted: {', '.join(cal.fitted)}.",
+        *(
+            [f"# Kept from {cal.kept_from} (fitted there): {', '.join(DC_TRAITS)}."]
+            if cal.kept_from is not None
+            else []
+        ),
         "# Every other trait is the base population's. Use it with",
         "#   study dry-run --population population.toml",
         "",
@@ -41,6 +46,8 @@ def population_toml(cal: Calibration) -> str:
     for f in fields(PopulationSpec):
         d = asdict(getattr(cal.population, f.name))
         mark = "  # fitted" if f.name in fitted else ""
+        if cal.kept_from is not None and f.name in DC_TRAITS:
+            mark = f"  # kept from {cal.kept_from}"
         if f.name in se:
             mark += f", standard error of the mean {_num(se[f.name])}"
         lines.append(
@@ -85,6 +92,14 @@ def report_markdown(cal: Calibration) -> str:
             " (study/calibration/fit.py), then the population's mean and SD per trait.",
             "",
         ]
+        if cal.kept_from is not None:
+            out += [
+                "The traits without assistance ("
+                + ", ".join(f"`{n}`" for n in DC_TRAITS)
+                + f") were kept as {cal.kept_from} gives them (fitted there, see its report),"
+                " not fitted here; the check below draws them from that population too.",
+                "",
+            ]
         if not any(n in ASSIST_TRAITS for n in cal.fitted):
             out += [
                 "Only direct control was fitted: the traits that involve assistance"

@@ -77,6 +77,18 @@ def calibrate(
             " control alone fits every trait that does not involve assistance).",
         ),
     ] = None,
+    direct_control_from: Annotated[
+        Path | None,
+        typer.Option(
+            "--direct-control-from",
+            dir_okay=False,
+            help="With --db: a population file fitted earlier (e.g. by `study calibrate"
+            " --methods DC` on the same pilot) whose traits without assistance are kept as"
+            " they are; only the two traits of assistance are fitted, from the trials of the"
+            " methods that predict the goal (NG, LB) against each participant's DC trials."
+            " Skips the direct-control stage, about half of the time.",
+        ),
+    ] = None,
     design_points: Annotated[
         int | None,
         typer.Option(
@@ -126,9 +138,13 @@ def calibrate(
         stored_protocol,
     )
     from study.calibration.report import write_outputs
+    from study.cli.simulate import _population_or_fail
+    from study.runtime.dryrun import protocol_with_overrides
 
     if (db is None) == (table1 is None):
         fail(errors.CalibrationError("give one of --db (a pilot) or --table1 (a Table I file)"), 2)
+    if direct_control_from is not None and db is None:
+        fail(errors.CalibrationError("--direct-control-from goes with --db (a pilot)"), 2)
     if out.suffix != ".toml":
         fail(errors.CalibrationError(f"--out must name a .toml file, got {out}"), 2)
     output_file_or_fail(out, "--out")
@@ -139,6 +155,12 @@ def calibrate(
             url = open_db_or_fail(db, "read")
             pf = protocol_or_fail(protocol) if protocol is not None else stored_protocol(url)
             wanted = None if methods is None else [m.strip() for m in methods.split(",") if m]
+            kept = None
+            if direct_control_from is not None:
+                table = _population_or_fail(direct_control_from)
+                kept = protocol_with_overrides(
+                    pf, out.parent, population=table
+                ).population  # validated as `study dry-run --population` validates it
             with _Bars() as bars:
                 cal = calibrate_pilot(
                     url,
@@ -150,6 +172,10 @@ def calibrate(
                     workers=workers,
                     progress=bars,
                     source=db,
+                    direct_control=kept,
+                    direct_control_source=(
+                        None if direct_control_from is None else str(direct_control_from)
+                    ),
                 )
         else:
             assert table1 is not None

@@ -301,6 +301,30 @@ def test_calibrate_refuses_a_pilot_without_enough_trials(tmp_path: Path) -> None
     assert "16 completed direct-control trials from 4 participant(s), 0 of them" in lines[0]
     assert not (tmp_path / "p.toml").exists()
 
+    # Kept traits without assistance leave only the traits of assistance: a pilot (here its
+    # --methods) without NG or LB has nothing for them, said before anything is simulated
+    kept = tmp_path / "dc.toml"
+    kept.write_text("[simulation.population]\npreferred_speed_m_s = { mean = 0.06 }\n")
+    db = str(out / "study.db")
+    result = study_cli(
+        "calibrate", "--db", db, "--methods", "DC,OA", "--direct-control-from", str(kept),
+        "--out", str(tmp_path / "p.toml"),
+    )  # fmt: skip
+    assert result.exit_code == 2, result.output
+    line = " ".join(result.output.split())
+    assert f"with the traits without assistance kept from {kept}" in line
+    assert "(NG, LB); the pilot (--methods DC,OA) has none" in line
+    # a population file that `study dry-run --population` would refuse is refused alike
+    kept.write_text("[simulation.population]\npreferred_sped = { mean = 0.06 }\n")
+    result = study_cli(
+        "calibrate", "--db", db, "--direct-control-from", str(kept),
+        "--out", str(tmp_path / "p.toml"),
+    )  # fmt: skip
+    assert result.exit_code != 0
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and "unknown trait 'preferred_sped'" in lines[0], result.output
+    assert not (tmp_path / "p.toml").exists()
+
 
 def test_table1_paper_is_the_installed_copy_of_the_papers_table(tmp_path: Path) -> None:
     from study.calibration.calibrate import PAPER_TABLE_ONE
@@ -322,6 +346,12 @@ def test_calibrate_needs_one_source(tmp_path: Path) -> None:
     result = study_cli("calibrate", "--out", str(tmp_path / "p.toml"))
     assert result.exit_code == 2
     assert "give one of --db" in result.output
+    result = study_cli(
+        "calibrate", "--table1", "paper", "--direct-control-from", str(tmp_path / "dc.toml"),
+        "--out", str(tmp_path / "p.toml"),
+    )  # fmt: skip
+    assert result.exit_code == 2
+    assert "--direct-control-from goes with --db (a pilot)" in result.output
 
 
 def test_population_file_is_what_dry_run_reads(tmp_path: Path) -> None:
@@ -344,6 +374,33 @@ def test_population_file_is_what_dry_run_reads(tmp_path: Path) -> None:
     table = tomllib.loads(text)["simulation"]["population"]
     assert PopulationSpec.from_mapping(table) == base
     assert "preferred_speed_m_s = {" in text and "# fitted" in text
+
+
+def test_kept_traits_are_marked_in_the_population_file_and_the_report() -> None:
+    from study.calibration.calibrate import Calibration, Check
+    from study.calibration.fit import ASSIST_TRAITS, DC_TRAITS, Emulator
+    from study.calibration.report import population_toml, report_markdown
+
+    base = PopulationSpec()
+    box = Box.of(base, list(ASSIST_TRAITS))
+    emulator = Emulator(box, [], np.zeros((6, 0)), np.zeros(0), np.zeros(0), 4)
+    cal = Calibration(
+        source="pilot.db",
+        population=base,
+        fitted=ASSIST_TRAITS,
+        methods=["DC", "LB", "NG"],
+        emulators=[emulator],
+        check=Check([]),
+        kept_from="dc.toml",
+    )
+    lines = population_toml(cal).splitlines()
+    assert f"# Kept from dc.toml (fitted there): {', '.join(DC_TRAITS)}." in lines
+    marks = {line.split(" = ", 1)[0]: line.rsplit("}", 1)[1] for line in lines if " = {" in line}
+    assert {t: marks[t] for t in DC_TRAITS} == dict.fromkeys(DC_TRAITS, "  # kept from dc.toml")
+    assert {t: marks[t] for t in ASSIST_TRAITS} == dict.fromkeys(ASSIST_TRAITS, "  # fitted")
+    assert all(marks[t] == "" for t in marks if t not in DC_TRAITS + ASSIST_TRAITS)
+    report = " ".join(report_markdown(cal).split())
+    assert "were kept as dc.toml gives them (fitted there, see its report)" in report
 
 
 def test_a_failed_trial_has_no_statistics() -> None:

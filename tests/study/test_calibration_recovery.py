@@ -9,10 +9,11 @@ width of its range, or 3 of the standard errors the calibration reports for
 it, whichever is wider), its calibrated cohort's Table I (mean over
 participants) within one between-participant SD of the original cohort's,
 and fitted traits that differ between the two populations as the known
-ones do. From every method (both populations), the traits of assistance
-must come back within their tolerance too, and every method's Table I
-within one SD of the original's (its check cohort has 48 participants:
-`EVERY_METHOD_CHECK`).
+ones do. From every method (both populations: one calibrated whole, the
+other in stages with ``--direct-control-from`` the DC-only fit), the traits
+of assistance must come back within their tolerance too, and every
+method's Table I within one SD of the original's (its check cohort has 48
+participants: `EVERY_METHOD_CHECK`).
 """
 
 from __future__ import annotations
@@ -118,11 +119,16 @@ def _cohort(name: str, folder: Path) -> Path:
     return folder / "cohort" / "study.db"
 
 
-def _calibrate(db: Path, out: Path, *methods: str, check: int = 16) -> dict[str, dict[str, float]]:
-    """``study calibrate`` of ``db`` (only ``methods`` if given; a check cohort of ``check``),
-    its population's tables, each fitted trait's with the standard error of its mean the
-    file's comment gives (``se``)."""
+def _calibrate(
+    db: Path, out: Path, *methods: str, check: int = 16, kept: Path | None = None
+) -> dict[str, dict[str, float]]:
+    """``study calibrate`` of ``db`` (only ``methods`` if given; a check cohort of ``check``;
+    the traits without assistance kept from the population file ``kept`` if given), its
+    population's tables, each fitted trait's with the standard error of its mean the file's
+    comment gives (``se``)."""
     only = ["--methods", ",".join(methods)] if methods else []
+    if kept is not None:
+        only += ["--direct-control-from", str(kept)]
     _run(
         "calibrate", "--db", str(db), "--out", str(out), *only, "--protocol", str(PAPER),
         "--check-participants", str(check),
@@ -213,15 +219,27 @@ def _every_method_problems(
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", sorted(KNOWN))
-def test_recovery_from_every_method(from_direct_control, name: str) -> None:
+@pytest.mark.parametrize(("name", "staged"), [("fast_wandering", True), ("slow_careful", False)])
+def test_recovery_from_every_method(from_direct_control, name: str, staged: bool) -> None:
     # The traits without assistance come from the DC trials alone, whatever else the pilot
     # ran, so they are the DC-only fit's; the two traits of assistance (from NG's and LB's
     # trials) come back within their tolerance, and the calibrated cohort's Table I is within
-    # one SD of the original's in every method.
+    # one SD of the original's in every method. One population is calibrated whole, the
+    # other in stages as a lab may do it: the traits without assistance kept from the
+    # DC-only fit (--direct-control-from), only the traits of assistance fitted.
     direct, path = from_direct_control[name]
     db = path.parent / "cohort" / "study.db"
-    fitted = _calibrate(db, path.parent / "all.toml", check=EVERY_METHOD_CHECK)
+    out = path.parent / "all.toml"
+    fitted = _calibrate(db, out, check=EVERY_METHOD_CHECK, kept=path if staged else None)
     problems = _every_method_problems(name, fitted, direct)
-    problems += _table_one_off(name, path.parent / "all.toml")
+    problems += _table_one_off(name, out)
+    if staged:
+        text = out.read_text()
+        problems += [
+            f"{name} {t}: not marked as kept from the DC-only fit"
+            for t in DC_TRAITS
+            if not re.search(rf"^{t} = .*# kept from {re.escape(str(path))}$", text, re.M)
+        ]
+        problems += [f"{name} {t}: not marked as fitted" for t in ASSIST_TRAITS
+                     if not re.search(rf"^{t} = .*# fitted", text, re.M)]  # fmt: skip
     assert not problems, problems
