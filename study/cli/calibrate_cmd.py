@@ -86,7 +86,7 @@ def calibrate(
             " --methods DC` on the same pilot) whose traits without assistance are kept as"
             " they are; only the two traits of assistance are fitted, from the trials of the"
             " methods that predict the goal (NG, LB) against each participant's DC trials."
-            " Skips the direct-control stage, about half of the time.",
+            " Skips the direct-control stage, most of a calibration's time.",
         ),
     ] = None,
     design_points: Annotated[
