@@ -24,3 +24,12 @@ def test_ci_runs_the_readme_test_command_verbatim():
     tests = readme_commands()[1]
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     assert tests in ci
+
+
+def test_the_suite_keeps_its_order_under_xdist(request):
+    # tests/conftest.py: files reach the workers in the order collected, the longest first
+    if hasattr(request.config.option, "loadscopereorder"):
+        assert request.config.option.loadscopereorder is False
+    assert request.config.pluginmanager.has_plugin("xdist") == hasattr(
+        request.config.option, "loadscopereorder"
+    )
