@@ -41,30 +41,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from study.record.schema import SAMPLE_COLUMN_NAMES  # noqa: E402
+from study.record.verify import sample_digest_query  # noqa: E402
 
 _CLI = "import sys; from study.cli import app; sys.argv[0] = 'study'; app()"
 
 
 def sample_digest(db: Path) -> tuple[str, int]:
-    """`study.record.verify.sample_digest` of every attempt, read with plain sqlite3.
-
-    The same query and the same hash, but without the schema check: the
-    before tree may write an older schema version (fc384d5 writes version 3,
-    without the content hashes and triggers), whose samples' columns are the
-    same.
-    """
-    columns = [c for c in SAMPLE_COLUMN_NAMES if c not in ("trial_id", "loop_period_s")]
-    query = (
-        f"SELECT p.code, t.schedule_index, t.attempt, {', '.join('s.' + c for c in columns)}"
-        " FROM samples s JOIN trials t ON t.id = s.trial_id"
-        " JOIN participants p ON p.id = t.participant_id"
-        " ORDER BY p.code, t.schedule_index, t.attempt, s.step"
-    )
+    """`study.record.verify.sample_digest` of every attempt (its query and its hash), read
+    with plain sqlite3: without the schema check, since the before tree may write an older
+    schema version (fc384d5 writes version 3, without the content hashes and triggers), whose
+    samples' columns are the same."""
     h = hashlib.sha256()
     n = 0
     with sqlite3.connect(db) as conn:
-        for row in conn.execute(query):
+        for row in conn.execute(sample_digest_query(completed_only=False)):
             h.update(repr(tuple(row)).encode())
             n += 1
     return h.hexdigest(), n

@@ -14,6 +14,7 @@ from study.cli.common import (
     make_console,
     open_db_or_fail,
     output_file_or_fail,
+    population_or_fail,
     protocol_or_fail,
 )
 from study.config.protocol import DEFAULT_PROTOCOL
@@ -138,7 +139,6 @@ def calibrate(
         stored_protocol,
     )
     from study.calibration.report import write_outputs
-    from study.cli.simulate import _population_or_fail
     from study.runtime.dryrun import protocol_with_overrides
 
     if (db is None) == (table1 is None):
@@ -157,7 +157,7 @@ def calibrate(
             wanted = None if methods is None else [m.strip() for m in methods.split(",") if m]
             kept = None
             if direct_control_from is not None:
-                table = _population_or_fail(direct_control_from)
+                table = population_or_fail(direct_control_from)
                 kept = protocol_with_overrides(
                     pf, out.parent, population=table
                 ).population  # validated as `study dry-run --population` validates it

@@ -42,6 +42,7 @@ import os
 import shlex
 import sqlite3
 import sys
+import tomllib
 import traceback
 import urllib.parse
 from collections.abc import Iterator, Sequence
@@ -662,3 +663,32 @@ def writing(path: Path, option: str) -> Iterator[None]:
                 f"the disk is full writing {option} {path}: free some space and run this again"
             ) from None
         raise errors.OutputWriteError(f"cannot write {option} {path}: {e.strerror or e}") from None
+
+
+def population_or_fail(path: Path) -> dict[str, Any]:
+    """The trait tables of a population file (``--population``), or one line and exit 2.
+
+    The file holds ``[simulation.population]`` and nothing else; its values
+    are validated with the rest of the protocol they go into.
+    """
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8").removeprefix("\ufeff"))
+    except FileNotFoundError:
+        fail(errors.ProtocolError(f"{path}: no such population file"))
+    except (OSError, UnicodeDecodeError) as e:
+        fail(errors.ProtocolError(f"{path}: cannot be read: {e}"))
+    except tomllib.TOMLDecodeError as e:
+        fail(errors.ProtocolError(" ".join(f"{path}: TOML syntax: {e}".split())))
+    simulation = data.get("simulation")
+    table = simulation.get("population") if isinstance(simulation, dict) else None
+    others = sorted(set(data) - {"simulation"}) + sorted(
+        f"simulation.{k}" for k in (simulation or {}) if k != "population"
+    )
+    if not isinstance(table, dict) or not table or others:
+        fail(
+            errors.ProtocolError(
+                f"{path}: a population file holds one table, [simulation.population], with a"
+                " table per trait" + (f"; it also holds {', '.join(others)}" if others else "")
+            )
+        )
+    return table

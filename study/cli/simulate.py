@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
@@ -18,6 +17,7 @@ from study.cli.common import (
     make_console,
     open_db_or_fail,
     output_dir_or_fail,
+    population_or_fail,
     protocol_or_fail,
 )
 from study.config.protocol import DEFAULT_PROTOCOL
@@ -80,7 +80,7 @@ def dry_run(
     from study.runtime.dryrun import safety_summary
 
     pf = protocol_or_fail(protocol)
-    traits = None if population is None else _population_or_fail(population)
+    traits = None if population is None else population_or_fail(population)
     output_dir_or_fail(out, "--out")
     if traits is not None:  # its values are checked as the protocol's, before anything runs
         from study.runtime.dryrun import protocol_with_overrides
@@ -201,32 +201,3 @@ def _dry_run_hint(message: str) -> str:
         "pass --recover to store it as aborted",
         "stop that process (another dry-run or `study run` on this database) and resume",
     )
-
-
-def _population_or_fail(path: Path) -> dict[str, Any]:
-    """The trait tables of a population file (``--population``), or one line and exit 2.
-
-    The file holds ``[simulation.population]`` and nothing else; its values
-    are validated with the rest of the protocol they go into.
-    """
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8").removeprefix("\ufeff"))
-    except FileNotFoundError:
-        fail(errors.ProtocolError(f"{path}: no such population file"))
-    except (OSError, UnicodeDecodeError) as e:
-        fail(errors.ProtocolError(f"{path}: cannot be read: {e}"))
-    except tomllib.TOMLDecodeError as e:
-        fail(errors.ProtocolError(" ".join(f"{path}: TOML syntax: {e}".split())))
-    simulation = data.get("simulation")
-    table = simulation.get("population") if isinstance(simulation, dict) else None
-    others = sorted(set(data) - {"simulation"}) + sorted(
-        f"simulation.{k}" for k in (simulation or {}) if k != "population"
-    )
-    if not isinstance(table, dict) or not table or others:
-        fail(
-            errors.ProtocolError(
-                f"{path}: a population file holds one table, [simulation.population], with a"
-                " table per trait" + (f"; it also holds {', '.join(others)}" if others else "")
-            )
-        )
-    return table

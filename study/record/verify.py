@@ -83,6 +83,21 @@ def verify_database(url: str | os.PathLike[str]) -> VerifyReport:
         engine.dispose()
 
 
+def sample_digest_query(*, completed_only: bool = True) -> str:
+    """The SQL of `sample_digest`'s rows (plain SQL: any driver, any schema version with
+    these sample columns, can run it)."""
+    from study.record.schema import SAMPLE_COLUMN_NAMES
+
+    columns = [c for c in SAMPLE_COLUMN_NAMES if c not in ("trial_id", "loop_period_s")]
+    return (
+        f"SELECT p.code, t.schedule_index, t.attempt, {', '.join('s.' + c for c in columns)}"
+        " FROM samples s JOIN trials t ON t.id = s.trial_id"
+        " JOIN participants p ON p.id = t.participant_id"
+        + (" WHERE t.status = 'completed'" if completed_only else "")
+        + " ORDER BY p.code, t.schedule_index, t.attempt, s.step"
+    )
+
+
 def sample_digest(db: str | os.PathLike[str], *, completed_only: bool = True) -> tuple[str, int]:
     """(SHA-256, rows) of a database's samples: do two databases hold the same trials?
 
@@ -94,16 +109,7 @@ def sample_digest(db: str | os.PathLike[str], *, completed_only: bool = True) ->
     """
     from sqlalchemy import text
 
-    from study.record.schema import SAMPLE_COLUMN_NAMES
-
-    columns = [c for c in SAMPLE_COLUMN_NAMES if c not in ("trial_id", "loop_period_s")]
-    query = (
-        f"SELECT p.code, t.schedule_index, t.attempt, {', '.join('s.' + c for c in columns)}"
-        " FROM samples s JOIN trials t ON t.id = s.trial_id"
-        " JOIN participants p ON p.id = t.participant_id"
-        + (" WHERE t.status = 'completed'" if completed_only else "")
-        + " ORDER BY p.code, t.schedule_index, t.attempt, s.step"
-    )
+    query = sample_digest_query(completed_only=completed_only)
     engine = database.open_engine(db)
     h = hashlib.sha256()
     n = 0
