@@ -333,7 +333,10 @@ def run_participant_to_end(
     collections that the trials' many small objects set off then no longer
     walk those hundreds of thousands of objects every time. They are handed
     back (`gc.unfreeze`) at the end, so a long-lived worker (a sweep's) that
-    runs one participant after another leaks nothing.
+    runs one participant after another leaks nothing. No collection runs
+    before the freeze: a full one walks all of those objects (about 50 ms a
+    participant), and what garbage it would find is only kept until the
+    participant's end, when `gc.unfreeze` hands it back too.
     """
     from study.runtime.session import run_participant
     from study.runtime.simulated_answers import SimulatedAsker
@@ -354,7 +357,6 @@ def run_participant_to_end(
     error: str | None = None
     try:
         runner.open()
-        gc.collect()
         gc.freeze()
         while True:
             summary = run_participant(db, code, runner, pf, rescue_dir=rescue_dir, asker=asker)

@@ -145,6 +145,8 @@ class Scene:
         self.env: Environment | None = None
         self._bodies: list[int] = []
         self._object_bodies: list[int] = []
+        #: the cylinder bodies on the table, by (radius, height), for the next environment
+        self._cylinder_bodies: dict[tuple[float, float], list[int]] = {}
         self._objects_xy = np.zeros((0, 2))
         self.held: int | None = None
         #: the arm's joints now (rad), as `panda_ik_joints` gave them
@@ -172,6 +174,11 @@ class Scene:
     def _connect(self) -> None:
         p, pybullet_data = import_pybullet()
         self._p = p
+        # a new client has none of an earlier one's bodies
+        self.env = None
+        self.held = None
+        self._bodies = []
+        self._object_bodies = []
         if self.config.gui:
             opts = f"--width={self.config.window_width_px} --height={self.config.window_height_px}"
             self.client = p.connect(p.GUI, options=opts)
@@ -270,7 +277,21 @@ class Scene:
         self.mat_body = self._box((0.25, 0.25, 0.0005), (cx, cy, 0.0005), WORKSPACE)
 
     def _cylinder(self, c: Cylinder, rgba: tuple[float, float, float, float]) -> int:
+        """A cylinder body standing at ``c`` in colour ``rgba``.
+
+        A body of the same size that the last environment had is moved and
+        recoloured: PyBullet takes about 0.4 ms to create one (a trial's
+        set-up would otherwise cost several milliseconds), 0.02 ms to move one.
+        """
         p, cid = self._p, self.client
+        wx, wy = self.frame.to_world(c.x_m, c.y_m)
+        position = (wx, wy, c.height_m / 2 + 0.001)
+        spare = self._cylinder_bodies.get((c.radius_m, c.height_m))
+        if spare:
+            body = spare.pop()
+            p.resetBasePositionAndOrientation(body, position, (0, 0, 0, 1), physicsClientId=cid)
+            p.changeVisualShape(body, -1, rgbaColor=rgba, physicsClientId=cid)
+            return body
         vis = p.createVisualShape(
             p.GEOM_CYLINDER,
             radius=c.radius_m,
@@ -278,13 +299,12 @@ class Scene:
             rgbaColor=rgba,
             physicsClientId=cid,
         )
-        wx, wy = self.frame.to_world(c.x_m, c.y_m)
         return int(
             p.createMultiBody(
                 baseMass=0,
                 baseCollisionShapeIndex=-1,
                 baseVisualShapeIndex=vis,
-                basePosition=(wx, wy, c.height_m / 2 + 0.001),
+                basePosition=position,
                 physicsClientId=cid,
             )
         )
@@ -293,8 +313,13 @@ class Scene:
         """Put ``env``'s cylinders on the table and the gripper at its start; the pose reached."""
         self._check()
         p, cid = self._p, self.client
-        for body in self._bodies:
-            p.removeBody(body, physicsClientId=cid)
+        # the last environment's cylinders are reused where sizes match, the rest removed
+        spares = self._cylinder_bodies
+        spares.clear()
+        old = self.env
+        if old is not None:
+            for c, body in zip((*old.objects, old.obstacle, old.place), self._bodies, strict=True):
+                spares.setdefault((c.radius_m, c.height_m), []).append(body)
         self.env = env
         self.held = None
         self._object_bodies = [
@@ -306,6 +331,10 @@ class Scene:
             self._cylinder(env.obstacle, BLUE),
             self._cylinder(env.place, GREEN),
         ]
+        for bodies in spares.values():
+            for body in bodies:
+                p.removeBody(body, physicsClientId=cid)
+        spares.clear()
         self._objects_xy = env.object_positions().copy()
         self._set_fingers(FINGER_OPEN_M)
         self._q = list(_START_JOINTS)

@@ -31,6 +31,42 @@ def test_ik_reaches_a_grid_over_the_workspace_within_5_mm(scene: Scene) -> None:
     assert worst_m < 0.005
 
 
+def test_each_environment_shows_exactly_its_cylinders_where_and_in_the_colour_it_says() -> None:
+    """Cylinders are reused between environments: none is left over, none has the old look."""
+    from dataclasses import replace
+
+    from study.sim.scene import BLUE, GREEN, OTHER_OBJECT, RED
+
+    e1, e2 = STUDY_ENVIRONMENTS["E1"], STUDY_ENVIRONMENTS["E2"]
+    wide = replace(e2, obstacle=replace(e2.obstacle, radius_m=e2.obstacle.radius_m * 1.5))
+    with Scene(SceneConfig(gui=False)) as s:
+        p, cid = s._p, s.client
+        fixed = p.getNumBodies(physicsClientId=cid)  # the robot, the table and the mat
+        for env in (e1, e2, wide, e1, e1):
+            s.set_environment(env)
+            cylinders = [*env.objects, env.obstacle, env.place]
+            bodies = [*s._object_bodies, s.task_bodies()["pole"], s.task_bodies()["place"]]
+            assert p.getNumBodies(physicsClientId=cid) == fixed + len(cylinders)
+            assert len(set(bodies)) == len(cylinders)
+            colours = [
+                *(RED if i == env.target_index else OTHER_OBJECT for i in range(len(env.objects))),
+                BLUE,
+                GREEN,
+            ]
+            for c, body, rgba in zip(cylinders, bodies, colours, strict=True):
+                (shape,) = p.getVisualShapeData(body, physicsClientId=cid)
+                assert shape[3][0] == pytest.approx(c.height_m)  # (length, radius, ...)
+                assert shape[3][1] == pytest.approx(c.radius_m)
+                assert shape[7] == pytest.approx(rgba)
+                pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+                wx, wy = s.frame.to_world(c.x_m, c.y_m)
+                assert pos == pytest.approx((wx, wy, c.height_m / 2 + 0.001), abs=1e-9)
+                assert orn == pytest.approx((0, 0, 0, 1))
+            assert s.held is None and s.object_positions() == pytest.approx(env.object_positions())
+            if env is e1:
+                s.grasp(env.target_index, np.array([0.3, 0.2]))  # left held for the next one
+
+
 def test_frames_are_right_handed_and_invert() -> None:
     f = DEFAULT_FRAME
     ox, oy = f.to_world(0.0, 0.0)
