@@ -165,6 +165,8 @@ class PyBulletRunner:
     #: the clock time until which the last result stays on screen, None when none is shown
     _result_until: float | None = None
     _rate_hz: float = 30.0
+    #: whether `open` made ``scene`` (and `close` may keep it for the next runner)
+    _own_scene: bool = False
 
     def _notify(self, message: str) -> None:
         (self.notify or _stderr)(message)
@@ -195,7 +197,8 @@ class PyBulletRunner:
                 if self.window_title is not None:
                     config = dataclasses.replace(config, window_title=self.window_title)
             self._screen_px = screen_size_px() if config.gui else None
-            self.scene = Scene(config).connect()
+            self.scene = _headless_scene(config)
+            self._own_scene = True
         except BaseException:
             self.close()
             raise
@@ -390,11 +393,46 @@ class PyBulletRunner:
                 self.device.disconnect()
                 self.device = None
             if self.scene is not None:
-                self.scene.disconnect()
+                if self._own_scene:
+                    _release_scene(self.scene)
+                else:
+                    self.scene.disconnect()
                 self.scene = None
+                self._own_scene = False
             if self._thread_limits is not None:
                 self._thread_limits.restore_original_limits()
                 self._thread_limits = None
+
+
+#: a headless scene a closed runner left connected, for the next runner of this process
+_IDLE_SCENES: list[Scene] = []
+
+
+def _headless_scene(config: SceneConfig) -> Scene:
+    """A connected scene for ``config``: the idle headless one if it has this config.
+
+    Connecting a client and loading the Panda costs about 45 ms; a dry-run's
+    or a sweep's worker opens a runner for every participant. Nothing of a
+    scene carries over to a trial: `Scene.set_environment` puts the
+    cylinders, the fingers and the arm back for each one.
+    """
+    while _IDLE_SCENES:
+        scene = _IDLE_SCENES.pop()
+        # each trial sets its own camera: the one the last trial left counts for nothing
+        same = dataclasses.replace(scene.config, camera=config.camera) == config
+        if same and scene.is_connected():
+            scene.set_camera(config.camera)
+            return scene
+        scene.disconnect()
+    return Scene(config).connect()
+
+
+def _release_scene(scene: Scene) -> None:
+    """Keep a headless scene for the next runner (one at most); disconnect any other."""
+    if scene.config.gui or not scene.is_connected() or _IDLE_SCENES:
+        scene.disconnect()
+    else:
+        _IDLE_SCENES.append(scene)
 
 
 def make_runner(

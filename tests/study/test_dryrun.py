@@ -89,3 +89,55 @@ def test_the_summary_has_a_safety_line_per_method(tmp_path: Path) -> None:
         else:
             assert "deepest" not in line
     assert table["n_entered"].sum() > 0  # this synthetic study has an entry (DC)
+
+
+def test_a_participant_after_another_on_the_kept_scene_gets_the_samples_of_a_fresh_one(
+    tmp_path: Path,
+) -> None:
+    """A worker's runners share one headless scene: nothing of the first participant shows."""
+    import sqlite3
+
+    import study.runtime.teleop as teleop
+    from study.runtime.dryrun import make_simulated_runner
+    from study.runtime.session import run_participant
+
+    def forget_idle_scenes() -> None:
+        while teleop._IDLE_SCENES:
+            teleop._IDLE_SCENES.pop().disconnect()
+
+    def samples(db: Path, code: str) -> list[tuple[object, ...]]:
+        with sqlite3.connect(db) as conn:
+            columns = [r[1] for r in conn.execute("PRAGMA table_info(samples)")]
+            kept = ", ".join(f"s.{c}" for c in columns if c != "loop_period_s")
+            return conn.execute(
+                f"SELECT t.schedule_index, {kept} FROM samples s JOIN trials t"
+                " ON t.id = s.trial_id JOIN participants p ON p.id = t.participant_id"
+                " WHERE p.code = ? ORDER BY t.schedule_index, s.step",
+                (code,),
+            ).fetchall()
+
+    def run(db: Path, code: str, trials: int) -> object:
+        runner = make_simulated_runner(pf, code)
+        runner.open()
+        scene = runner.scene
+        try:
+            run_participant(db, code, runner, pf, max_trials=trials)
+        finally:
+            runner.close()
+        return scene
+
+    pf = protocol_with_overrides(PAPER_PF, tmp_path, participants=4, sets=1)
+    forget_idle_scenes()
+    try:
+        kept, fresh = tmp_path / "kept.db", tmp_path / "fresh.db"
+        for db in (kept, fresh):
+            init_study(db, pf, simulated=True, allow_unbalanced=True)
+        first = run(kept, "S01", 3)
+        assert teleop._IDLE_SCENES == [first]  # closed, kept connected for the next runner
+        assert run(kept, "S02", 3) is first
+        forget_idle_scenes()
+        assert run(fresh, "S02", 3) is not first
+        assert len(samples(kept, "S02")) > 100
+        assert samples(kept, "S02") == samples(fresh, "S02")
+    finally:
+        forget_idle_scenes()
