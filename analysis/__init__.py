@@ -5,6 +5,7 @@ Reads the database only (any SQLAlchemy URL), never the simulator.
 - `analysis.load`: the schema, read into long DataFrames.
 - `analysis.metrics`: per-trial duration, travel distance, proximity, cosine distance,
   and safety (whether, how deep and how long the gripper entered the obstacle).
+- `analysis.steps`: the per-step measures behind them, numpy only (no pandas).
 - `analysis.stats`: repeated-measures ANOVA, Mauchly, Greenhouse-Geisser, effect
   sizes, Holm pairwise tests, Friedman, MixedLM for missing cells.
 - `analysis.tables`, `analysis.figures`: Table I, the Safety table, boxplots, trajectories.

@@ -51,12 +51,36 @@ collision detector.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-
 import numpy as np
 import pandas as pd
 
-INPUT_EPS = 1e-9
+# the per-step measures, numpy only (a trial worker reads them without pandas)
+from analysis.steps import (
+    INPUT_EPS,
+    cosine_distance_steps,
+    mean_cosine_distance,
+    obstacle_surface_distance_m,
+    path_length_m,
+)
+
+__all__ = [
+    "ENTRY_EPS_M",
+    "INPUT_EPS",
+    "METRICS",
+    "METRIC_LABELS",
+    "METRIC_LONG_NAMES",
+    "METRIC_UNITS",
+    "SAFETY_LABELS",
+    "SAFETY_LONG_NAMES",
+    "SAFETY_METRICS",
+    "SAFETY_UNITS",
+    "cosine_distance_steps",
+    "mean_cosine_distance",
+    "obstacle_surface_distance_m",
+    "path_length_m",
+    "trial_metrics",
+]
+
 #: a sample is inside the obstacle when its surface distance is below -ENTRY_EPS_M (m)
 ENTRY_EPS_M = 1e-9
 
@@ -100,51 +124,6 @@ SAFETY_LONG_NAMES: dict[str, str] = {
     "depth_cm": "depth of an entry (a trial's deepest penetration of the gripper centre)",
     "time_inside_s": "time the gripper centre spent inside the obstacle",
 }
-
-
-def path_length_m(x_m: np.ndarray, y_m: np.ndarray) -> float:
-    """Return the length (m) of the polyline through the points (x_m, y_m)."""
-    x, y = np.asarray(x_m, dtype=float), np.asarray(y_m, dtype=float)
-    return float(np.hypot(np.diff(x), np.diff(y)).sum())
-
-
-def obstacle_surface_distance_m(
-    x_m: np.ndarray, y_m: np.ndarray, obstacle: Mapping[str, float]
-) -> np.ndarray:
-    """Return the distance (m) from each gripper centre to the cylinder obstacle's surface."""
-    d = (
-        np.hypot(np.asarray(x_m) - obstacle["x_m"], np.asarray(y_m) - obstacle["y_m"])
-        - obstacle["radius_m"]
-    )
-    return np.asarray(d)
-
-
-def cosine_distance_steps(
-    user_xy: np.ndarray, cmd_xy: np.ndarray, input_eps: float = INPUT_EPS
-) -> np.ndarray:
-    """Return 1 - cos(user, cmd) per step; NaN where the user gave no input.
-
-    ``user_xy`` and ``cmd_xy`` have shape (n, 2). A zero executed command
-    under non-zero input gives 1 (see the module docstring).
-    """
-    user = np.asarray(user_xy, dtype=float).reshape(-1, 2)
-    cmd = np.asarray(cmd_xy, dtype=float).reshape(-1, 2)
-    user_norm = np.hypot(user[:, 0], user[:, 1])
-    cmd_norm = np.hypot(cmd[:, 0], cmd[:, 1])
-    has_input = user_norm > input_eps
-    moving = cmd_norm > input_eps
-    dot = user[:, 0] * cmd[:, 0] + user[:, 1] * cmd[:, 1]
-    denom = np.where(has_input & moving, user_norm * cmd_norm, 1.0)
-    cos = np.where(has_input & moving, np.clip(dot / denom, -1.0, 1.0), 0.0)
-    return np.where(has_input, 1.0 - cos, np.nan)
-
-
-def mean_cosine_distance(
-    user_xy: np.ndarray, cmd_xy: np.ndarray, input_eps: float = INPUT_EPS
-) -> float:
-    """Return the mean cosine distance over the steps with input (NaN if none)."""
-    d = cosine_distance_steps(user_xy, cmd_xy, input_eps)
-    return float(np.nanmean(d)) if np.isfinite(d).any() else float("nan")
 
 
 def trial_metrics(

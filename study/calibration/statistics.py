@@ -65,7 +65,7 @@ from typing import Any
 
 import numpy as np
 
-from analysis.metrics import mean_cosine_distance, path_length_m
+from analysis.steps import mean_cosine_distance, path_length_m
 from ngsc.geometry import Environment, Workspace
 from ngsc.types import FloatArray
 

@@ -19,7 +19,7 @@ questionnaire it reads what the questionnaire is about from the database
 Practice trials are never what a questionnaire is about. Each trial
 becomes a `TrialSummary`: its duration and success (``trials``), its mean
 cosine distance between the user's and the executed planar command over
-the steps with input (`analysis.metrics.mean_cosine_distance`, as Table I
+the steps with input (`analysis.steps.mean_cosine_distance`, as Table I
 computes it, from ``samples``), and the participant's usual duration: the
 median duration of its completed trials (practice included) up to the
 occasion's trial, so an answer does not depend on what ran after it.
@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import Engine, select
 
-from analysis.metrics import mean_cosine_distance
+from analysis.steps import mean_cosine_distance
 from study.config.questionnaires import Instrument
 from study.errors import QuestionnaireError
 from study.participants.answers import AnswerModel, AnswerModelParams, ItemSpec, TrialSummary

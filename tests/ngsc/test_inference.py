@@ -251,15 +251,23 @@ try:
     summary = run_participant(db, "S01", runner, pf, rescue_dir=out / "unsaved", max_trials=4)
 finally:
     runner.close()
+# a whole participant as a dry-run's worker runs it: trials and questionnaire answers
+error = dryrun.run_participant_to_end(db, "S02", pf, out / "unsaved", dryrun.make_simulated_runner)
 with sqlite3.connect(db) as conn:
+    (answered,) = conn.execute(
+        "SELECT count(*) FROM responses r JOIN participants p ON p.id = r.participant_id"
+        " WHERE p.code = 'S02'"
+    ).fetchone()
     notes = conn.execute(
         "SELECT t.method, e.detail FROM events e JOIN trials t ON t.id = e.trial_id"
         " WHERE e.kind = 'note' AND e.detail LIKE 'robot policy:%' AND t.status = 'completed'"
     ).fetchall()
 heavy = ["torch", "ngsc.trajopt", "ngsc.ioc", "ngsc.rollout", "ngsc.network",
-         "scipy.optimize", "matplotlib"]
+         "scipy.optimize", "matplotlib", "pandas"]
 print(json.dumps({
     "completed": summary.completed,
+    "error": error,
+    "answered": answered,
     "notes": notes,
     "loaded": [m for m in heavy if m in sys.modules],
     "inference": "ngsc.inference" in sys.modules,
@@ -267,7 +275,7 @@ print(json.dumps({
 """
 
 
-def test_a_simulated_trial_imports_neither_torch_nor_the_training_code(tmp_path: Path) -> None:
+def test_a_simulated_trial_imports_neither_torch_nor_the_training_code_nor_pandas(tmp_path: Path) -> None:
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     script = textwrap.dedent(_TRIAL)
     protocol = ROOT / "protocols" / "ngsc_2020.toml"
@@ -282,6 +290,7 @@ def test_a_simulated_trial_imports_neither_torch_nor_the_training_code(tmp_path:
     assert proc.returncode == 0, proc.stderr
     result = json.loads(next(line for line in proc.stdout.splitlines() if line.startswith("{")))
     assert result["completed"] == 4
+    assert result["error"] is None and result["answered"] > 0
     methods = {method: detail for method, detail in result["notes"]}
     assert set(methods) == {"DC", "NG", "LB", "OA"}
     assert methods["NG"].startswith("robot policy: network;")
