@@ -10,12 +10,19 @@ never written: calibration needs thousands of trials and keeps only their
 `simulate` spreads the trials over worker processes (spawned, one
 single-threaded PyBullet client each) and returns the statistics in the
 order given; the same list of `SimTrial` gives the same statistics, whatever
-the number of workers.
+the number of workers. A trial's statistics are a function of the protocol
+and the `SimTrial` alone, so those of the trials this process simulated
+last (up to `MEMO_TRIALS`) are kept and not simulated again: a whole
+calibration after a DC-only one of the same pilot (its DC stage is the
+same trials) or a refinement step back at a point already run costs
+nothing for them.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import threading
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -165,6 +172,39 @@ def record_from_buffer(
 
 _WORKER: _Simulator | None = None
 
+#: how many trials' statistics `simulate` keeps (a calibration simulates about 10,000)
+MEMO_TRIALS = 50_000
+_MEMO: OrderedDict[tuple[str, SimTrial], dict[str, float]] = OrderedDict()
+_MEMO_LOCK = threading.Lock()
+
+
+def _remembered(keys: Sequence[tuple[str, SimTrial]]) -> list[dict[str, float] | None]:
+    """The kept statistics of each key (a copy), None where there are none; refreshes them."""
+    out: list[dict[str, float] | None] = []
+    with _MEMO_LOCK:
+        for key in keys:
+            stats = _MEMO.get(key)
+            if stats is not None:
+                _MEMO.move_to_end(key)
+                stats = dict(stats)
+            out.append(stats)
+    return out
+
+
+def _remember(keys: Sequence[tuple[str, SimTrial]], stats: Sequence[dict[str, float]]) -> None:
+    with _MEMO_LOCK:
+        for key, value in zip(keys, stats, strict=True):
+            _MEMO[key] = dict(value)
+            _MEMO.move_to_end(key)
+        while len(_MEMO) > MEMO_TRIALS:
+            _MEMO.popitem(last=False)
+
+
+def forget_simulated_trials() -> None:
+    """Drop the statistics `simulate` keeps (the next call simulates every trial)."""
+    with _MEMO_LOCK:
+        _MEMO.clear()
+
 
 def _init(pf: ProtocolFile) -> None:
     # Single-threaded BLAS comes from the environment (`one_thread_per_worker`); the trial
@@ -188,8 +228,31 @@ def simulate(
     """The statistics of each trial, in the order of ``trials``; ``progress(n)`` after each chunk.
 
     ``workers`` 1 runs them in this process (no start-up cost for a few trials).
+    Trials whose statistics this process kept (module docstring) are not
+    simulated again; they count in ``progress`` at once.
     """
     trials = list(trials)
+    keys = [(pf.hash, t) for t in trials]
+    out = _remembered(keys)
+    todo = [i for i, o in enumerate(out) if o is None]
+    if progress is not None and len(todo) < len(trials):
+        progress(len(trials) - len(todo))
+    if todo:
+        fresh = _simulate(pf, [trials[i] for i in todo], workers=workers, progress=progress)
+        _remember([keys[i] for i in todo], fresh)
+        for i, stats in zip(todo, fresh, strict=True):
+            out[i] = stats
+    return [o for o in out if o is not None]
+
+
+def _simulate(
+    pf: ProtocolFile,
+    trials: list[SimTrial],
+    *,
+    workers: int,
+    progress: Callable[[int], None] | None,
+) -> list[dict[str, float]]:
+    """`simulate` without the kept statistics: every trial is run."""
     out: list[dict[str, float] | None] = [None] * len(trials)
     if workers <= 1 or len(trials) <= _CHUNK:
         simulator = _Simulator(pf)

@@ -197,7 +197,7 @@ class PyBulletRunner:
                 if self.window_title is not None:
                     config = dataclasses.replace(config, window_title=self.window_title)
             self._screen_px = screen_size_px() if config.gui else None
-            self.scene = _headless_scene(config)
+            self.scene = _connected_scene(config)
             self._own_scene = True
         except BaseException:
             self.close()
@@ -408,8 +408,9 @@ class PyBulletRunner:
 _IDLE_SCENES: list[Scene] = []
 
 
-def _headless_scene(config: SceneConfig) -> Scene:
-    """A connected scene for ``config``: the idle headless one if it has this config.
+def _connected_scene(config: SceneConfig) -> Scene:
+    """A connected scene for ``config``: the idle headless one if it has this config (a
+    window is always a new one).
 
     Connecting a client and loading the Panda costs about 45 ms; a dry-run's
     or a sweep's worker opens a runner for every participant. Nothing of a

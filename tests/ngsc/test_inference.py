@@ -275,7 +275,9 @@ print(json.dumps({
 """
 
 
-def test_a_simulated_trial_imports_neither_torch_nor_the_training_code_nor_pandas(tmp_path: Path) -> None:
+def test_a_simulated_trial_imports_neither_torch_nor_the_training_code_nor_pandas(
+    tmp_path: Path,
+) -> None:
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     script = textwrap.dedent(_TRIAL)
     protocol = ROOT / "protocols" / "ngsc_2020.toml"

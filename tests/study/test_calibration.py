@@ -587,3 +587,51 @@ def test_crn_values_follow_the_sampler(mean, sd, lo, hi, distribution) -> None:
     # and move smoothly with the mean for a fixed draw
     values = [_crn_value(d, m, 0.3) for m in np.linspace(mean * 0.9, mean * 1.1, 5)]
     assert np.all(np.diff(values) > 0)
+
+
+def test_trials_simulated_once_are_not_simulated_again(monkeypatch) -> None:
+    """`simulate` keeps what it computed: the same trial of the same protocol is not run twice."""
+    from study.calibration import simulate as S
+    from study.config.protocol import load_protocol
+
+    pf = load_protocol(REPO / "protocols" / "ngsc_2020.toml")
+    people = PopulationSpec().sample_many(2, np.random.default_rng(5))
+    pairs = enumerate(zip(people, ("DC", "OA"), strict=True))
+    trials = [S.SimTrial(p, m, "E1", (7, i)) for i, (p, m) in pairs]
+    runs: list[S.SimTrial] = []
+    real_run = S._Simulator.run
+
+    def counted(self, trial):
+        runs.append(trial)
+        return real_run(self, trial)
+
+    monkeypatch.setattr(S._Simulator, "run", counted)
+    S.forget_simulated_trials()
+    try:
+        first = S.simulate(pf, trials)
+        assert runs == trials
+        first[0]["duration_s"] = -1.0  # the caller's copy: what is kept stays as simulated
+        counted_progress: list[int] = []
+        again = S.simulate(pf, [trials[1], trials[0]], progress=counted_progress.append)
+        assert runs == trials  # nothing simulated again
+        assert sum(counted_progress) == 2
+        assert again == [S.simulate(pf, [trials[1]])[0], S.simulate(pf, [trials[0]])[0]]
+        assert again[1]["duration_s"] != -1.0
+        # another seed, or another protocol, is another trial
+        other = replace(trials[0], seed=(7, 9))
+        S.simulate(pf, [other])
+        assert runs == [*trials, other]
+        slower = replace(pf, hash="0" * 64)
+        S.simulate(slower, [trials[0]])
+        assert runs == [*trials, other, trials[0]]
+        # beyond MEMO_TRIALS the least recently used go first
+        monkeypatch.setattr(S, "MEMO_TRIALS", 2)
+        S.simulate(pf, [trials[1]])  # used again: now the most recent but for the new one
+        newest = replace(trials[1], seed=(7, 10))
+        S.simulate(pf, [newest])
+        assert list(S._MEMO) == [(pf.hash, trials[1]), (pf.hash, newest)]
+        S.forget_simulated_trials()
+        S.simulate(pf, [trials[1]])
+        assert runs[-1] == trials[1]
+    finally:
+        S.forget_simulated_trials()

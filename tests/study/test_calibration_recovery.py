@@ -227,6 +227,9 @@ def test_recovery_from_every_method(from_direct_control, name: str, staged: bool
     # one SD of the original's in every method. One population is calibrated whole, the
     # other in stages as a lab may do it: the traits without assistance kept from the
     # DC-only fit (--direct-control-from), only the traits of assistance fitted.
+    # The whole fit's DC stage runs the DC-only fit's trials again: `simulate` kept their
+    # statistics from the fixture (this process), so its code runs but they are not simulated
+    # a second time.
     direct, path = from_direct_control[name]
     db = path.parent / "cohort" / "study.db"
     out = path.parent / "all.toml"
