@@ -320,21 +320,19 @@ class Scene:
         if old is not None:
             for c, body in zip((*old.objects, old.obstacle, old.place), self._bodies, strict=True):
                 spares.setdefault((c.radius_m, c.height_m), []).append(body)
-        self.env = env
+        # no environment until its bodies are all there (a PyBullet error meanwhile leaves none)
+        self.env, self._bodies, self._object_bodies = None, [], []
         self.held = None
-        self._object_bodies = [
+        objects = [
             self._cylinder(o, RED if i == env.target_index else OTHER_OBJECT)
             for i, o in enumerate(env.objects)
         ]
-        self._bodies = [
-            *self._object_bodies,
-            self._cylinder(env.obstacle, BLUE),
-            self._cylinder(env.place, GREEN),
-        ]
-        for bodies in spares.values():
-            for body in bodies:
+        bodies = [*objects, self._cylinder(env.obstacle, BLUE), self._cylinder(env.place, GREEN)]
+        for unused in spares.values():
+            for body in unused:
                 p.removeBody(body, physicsClientId=cid)
         spares.clear()
+        self.env, self._bodies, self._object_bodies = env, bodies, objects
         self._objects_xy = env.object_positions().copy()
         self._set_fingers(FINGER_OPEN_M)
         self._q = list(_START_JOINTS)
