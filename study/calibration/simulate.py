@@ -174,6 +174,8 @@ _WORKER: _Simulator | None = None
 
 #: how many trials' statistics `simulate` keeps (a calibration simulates about 10,000)
 MEMO_TRIALS = 50_000
+# A least-recently-used map by hand: `functools.lru_cache` caches one call, and here a
+# call's trials are looked up one by one and only the missing ones simulated, together.
 _MEMO: OrderedDict[tuple[str, SimTrial], dict[str, float]] = OrderedDict()
 _MEMO_LOCK = threading.Lock()
 

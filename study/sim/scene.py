@@ -145,8 +145,6 @@ class Scene:
         self.env: Environment | None = None
         self._bodies: list[int] = []
         self._object_bodies: list[int] = []
-        #: the cylinder bodies on the table, by (radius, height), for the next environment
-        self._cylinder_bodies: dict[tuple[float, float], list[int]] = {}
         self._objects_xy = np.zeros((0, 2))
         self.held: int | None = None
         #: the arm's joints now (rad), as `panda_ik_joints` gave them
@@ -276,17 +274,23 @@ class Scene:
         # the workspace, a pale mat a hair above the table top
         self.mat_body = self._box((0.25, 0.25, 0.0005), (cx, cy, 0.0005), WORKSPACE)
 
-    def _cylinder(self, c: Cylinder, rgba: tuple[float, float, float, float]) -> int:
+    def _cylinder(
+        self,
+        c: Cylinder,
+        rgba: tuple[float, float, float, float],
+        spares: dict[tuple[float, float], list[int]],
+    ) -> int:
         """A cylinder body standing at ``c`` in colour ``rgba``.
 
-        A body of the same size that the last environment had is moved and
-        recoloured: PyBullet takes about 0.4 ms to create one (a trial's
-        set-up would otherwise cost several milliseconds), 0.02 ms to move one.
+        A body of ``spares`` (bodies by radius and height) of its size is
+        taken, moved and recoloured: PyBullet takes about 0.4 ms to create one
+        (a trial's set-up would otherwise cost several milliseconds), 0.02 ms
+        to move one.
         """
         p, cid = self._p, self.client
         wx, wy = self.frame.to_world(c.x_m, c.y_m)
         position = (wx, wy, c.height_m / 2 + 0.001)
-        spare = self._cylinder_bodies.get((c.radius_m, c.height_m))
+        spare = spares.get((c.radius_m, c.height_m))
         if spare:
             body = spare.pop()
             p.resetBasePositionAndOrientation(body, position, (0, 0, 0, 1), physicsClientId=cid)
@@ -314,8 +318,7 @@ class Scene:
         self._check()
         p, cid = self._p, self.client
         # the last environment's cylinders are reused where sizes match, the rest removed
-        spares = self._cylinder_bodies
-        spares.clear()
+        spares: dict[tuple[float, float], list[int]] = {}
         old = self.env
         if old is not None:
             for c, body in zip((*old.objects, old.obstacle, old.place), self._bodies, strict=True):
@@ -324,14 +327,17 @@ class Scene:
         self.env, self._bodies, self._object_bodies = None, [], []
         self.held = None
         objects = [
-            self._cylinder(o, RED if i == env.target_index else OTHER_OBJECT)
+            self._cylinder(o, RED if i == env.target_index else OTHER_OBJECT, spares)
             for i, o in enumerate(env.objects)
         ]
-        bodies = [*objects, self._cylinder(env.obstacle, BLUE), self._cylinder(env.place, GREEN)]
+        bodies = [
+            *objects,
+            self._cylinder(env.obstacle, BLUE, spares),
+            self._cylinder(env.place, GREEN, spares),
+        ]
         for unused in spares.values():
             for body in unused:
                 p.removeBody(body, physicsClientId=cid)
-        spares.clear()
         self.env, self._bodies, self._object_bodies = env, bodies, objects
         self._objects_xy = env.object_positions().copy()
         self._set_fingers(FINGER_OPEN_M)
