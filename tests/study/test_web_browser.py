@@ -18,6 +18,7 @@ where it fails.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import os
 import shutil
@@ -128,6 +129,35 @@ def serving(app: Any) -> Iterator[str]:
         sock.close()
 
 
+class Served:
+    """``app`` (ASGI) keeping every HTTP response it sent as (method, path, status), in order.
+
+    The browser's own view of a page that moves on by itself can be missed: on a
+    loaded machine a WebDriver round trip can outlast the page. The server's
+    log cannot: it shows that a page was sent, and what the browser asked next.
+    """
+
+    def __init__(self, app: Any, delays: dict[tuple[str, str], float] | None = None) -> None:
+        self.app = app
+        self.log: list[tuple[str, str, int]] = []  # appended from the server's thread
+        #: (method, path) -> seconds the response waits once the application made it
+        self.delays = dict(delays or {})
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        delay = self.delays.get((scope["method"], scope["path"]), 0.0)
+
+        async def sending(message: Any) -> None:
+            if message["type"] == "http.response.start":
+                self.log.append((scope["method"], scope["path"], message["status"]))
+                await asyncio.sleep(delay)  # what a slow network or a loaded server does
+            await send(message)
+
+        await self.app(scope, receive, sending)
+
+
 class GatedRunner(ScriptedRunner):
     """The scripted runner whose every trial waits for `go` (the test watches it run first)."""
 
@@ -182,21 +212,56 @@ class StationSession(threading.Thread):
 
 
 def _wait(driver: Any, condition: Callable[[Any], Any], what: str) -> Any:
-    from selenium.common.exceptions import NoSuchElementException, StaleElementReferenceException
+    """``condition(driver)`` once it is truthy; a timeout says where the browser was."""
+    from selenium.common.exceptions import (
+        JavascriptException,
+        NoSuchElementException,
+        StaleElementReferenceException,
+        TimeoutException,
+    )
     from selenium.webdriver.support.ui import WebDriverWait
 
-    return WebDriverWait(
-        driver,
-        WAIT_S,
-        poll_frequency=0.2,
-        ignored_exceptions=(NoSuchElementException, StaleElementReferenceException),
-    ).until(condition, message=f"waited {WAIT_S:g} s for {what}")
+    try:
+        return WebDriverWait(
+            driver,
+            WAIT_S,
+            poll_frequency=0.2,
+            ignored_exceptions=(
+                NoSuchElementException,
+                StaleElementReferenceException,
+                JavascriptException,
+            ),
+        ).until(condition)
+    except TimeoutException:
+        try:
+            at = f"{driver.current_url}, heading {_read(driver, 'h1')!r}"
+        except Exception as e:  # the page itself may be what is wrong
+            at = f"no page to read ({type(e).__name__})"
+        raise TimeoutException(f"waited {WAIT_S:g} s for {what}; the browser is at {at}") from None
+
+
+def _read(driver: Any, css: str, what: str = "innerText") -> str:
+    """The first ``css`` element's text (or another property), read in one script call.
+
+    Found first and read after, an element of a page that moves on by itself
+    (the thanks page, a poll) can be gone in between, which Chromium reports
+    as an inspector error rather than a stale element.
+    """
+    from selenium.common.exceptions import NoSuchElementException
+
+    value = driver.execute_script(
+        "const e = document.querySelector(arguments[0]);"
+        " return e === null ? null : String(e[arguments[1]]).trim();",
+        css,
+        what,
+    )
+    if value is None:
+        raise NoSuchElementException(f"no {css} on the page")
+    return str(value)
 
 
 def _text(driver: Any, element_id: str) -> str:
-    from selenium.webdriver.common.by import By
-
-    return str(driver.find_element(By.ID, element_id).text)
+    return _read(driver, f"#{element_id}")
 
 
 def _fill_tlx(driver: Any, values: dict[str, int]) -> list[list[str]]:
@@ -211,23 +276,39 @@ def _fill_tlx(driver: Any, values: dict[str, int]) -> list[list[str]]:
     return fields
 
 
-def _submit(driver: Any) -> None:
+def _submit(driver: Any, served: Served, station: str = "A") -> None:
+    """Send the form; return once its answer was taken and the thank-you page reached the browser.
+
+    The thank-you page moves on by itself once its poll sees another page due
+    (after `study.web.app.THANKS_MS`), so it is seen either in the browser
+    ("Thank you") or, if it already moved on, in the server's log: the answer
+    redirected (303), the thanks page sent, then the station page fetched by
+    the thanks page's own poll (nothing else asks for it while this waits).
+    """
     from selenium.webdriver.common.by import By
 
+    here, start = f"/station/{station}", len(served.log)
     driver.find_element(By.ID, "submit").click()
-    _wait(
-        driver,
-        lambda d: d.find_element(By.TAG_NAME, "h1").text == "Thank you",
-        "the thank-you page",
-    )
+
+    def thanked(d: Any) -> bool:
+        log = served.log[start:]
+        answered = [i for i, r in enumerate(log) if r == ("POST", f"{here}/answer", 303)]
+        if not answered:
+            return False
+        after = log[answered[0] + 1 :]
+        if ("GET", f"{here}/thanks", 200) not in after:
+            return False
+        moved_on = ("GET", here, 200) in after[after.index(("GET", f"{here}/thanks", 200)) :]
+        return moved_on or _read(d, "h1") == "Thank you"
+
+    _wait(driver, thanked, "the thank-you page")
 
 
 def _tlx_for(driver: Any, occasion: str) -> None:
-    from selenium.webdriver.common.by import By
 
     _wait(
         driver,
-        lambda d: d.find_element(By.NAME, "occasion").get_attribute("value") == occasion,
+        lambda d: _read(d, '[name="occasion"]', "value") == occasion,
         f"the NASA-TLX of {occasion} on the station page",
     )
 
@@ -239,7 +320,8 @@ def test_a_participant_answers_in_the_browser_and_the_dashboard_follows_the_sess
     from selenium.webdriver.support.ui import Select
 
     db, pf = make_study(tmp_path, paper_text)
-    with serving(create_app(str(db), token=TOKEN)) as base:
+    served = Served(create_app(str(db), token=TOKEN))
+    with serving(served) as base:
         # the experimenter opens the dashboard once with the token; the cookie does the rest
         browser.get(f"{base}/dashboard?token={TOKEN}")
         assert browser.current_url == f"{base}/dashboard"
@@ -283,22 +365,19 @@ def test_a_participant_answers_in_the_browser_and_the_dashboard_follows_the_sess
             # the participant's page: the TLX about trial 1's mode, by its label only
             browser.get(f"{base}/station/A")
             _tlx_for(browser, "block:1:1")
-            title = browser.find_element(By.ID, "title").text
+            title = _read(browser, "#title")
             assert title == f"Workload (NASA-TLX): {first['method_label']}"
             assert not leaks(browser.page_source)
             values = dict(zip(TLX_ITEMS, (35, 20, 55, 15, 40, 10), strict=True))
             fields = _fill_tlx(browser, values)
             artefacts(browser, "participant-tlx")
-            _submit(browser)
+            _submit(browser, served)
 
             # back: the answered form does not stay; sent again anyway, it stores nothing
             browser.back()
             _wait(
                 browser,
-                lambda d: (
-                    d.current_url == f"{base}/station/A"
-                    and d.find_element(By.TAG_NAME, "h1").text == "Please wait"
-                ),
+                lambda d: d.current_url == f"{base}/station/A" and _read(d, "h1") == "Please wait",
                 "the station page after back, with nothing due",
             )
             status = browser.execute_async_script(
@@ -351,12 +430,12 @@ def test_a_participant_answers_in_the_browser_and_the_dashboard_follows_the_sess
             for index in (2, 3, 4):
                 _tlx_for(browser, f"block:1:{index}")
                 label = trial_row(db, "P01", index)["method_label"]
-                assert browser.find_element(By.ID, "title").text.endswith(label)
+                assert _read(browser, "#title").endswith(label)
                 _fill_tlx(browser, dict.fromkeys(TLX_ITEMS, 10 * index))
-                _submit(browser)  # the next page comes by itself (the poll)
+                _submit(browser, served)  # the next page comes by itself (the poll)
             _wait(
                 browser,
-                lambda d: d.find_element(By.ID, "title").text == "Your preference",
+                lambda d: _read(d, "#title") == "Your preference",
                 "the ranking",
             )
             order = ["Mode D", "Mode B", "Mode A", "Mode C"]
@@ -364,13 +443,13 @@ def test_a_participant_answers_in_the_browser_and_the_dashboard_follows_the_sess
                 Select(browser.find_element(By.NAME, f"rank_{rank}")).select_by_visible_text(label)
             assert not leaks(browser.page_source)
             artefacts(browser, "participant-ranking")
-            _submit(browser)
+            _submit(browser, served)
             resumed.join(timeout=WAIT_S)
             resumed.finish()
             # the session finished: the thank-you page turns into the last page by itself
             _wait(
                 browser,
-                lambda d: "That was the last part." in d.find_element(By.TAG_NAME, "main").text,
+                lambda d: "That was the last part." in _read(d, "main"),
                 "the last page once the session finished",
             )
             artefacts(browser, "participant-finished")
@@ -379,7 +458,7 @@ def test_a_participant_answers_in_the_browser_and_the_dashboard_follows_the_sess
             browser.get(f"{base}/station/A/thanks")
             _wait(
                 browser,
-                lambda d: "That was the last part." in d.find_element(By.TAG_NAME, "main").text,
+                lambda d: "That was the last part." in _read(d, "main"),
                 "the last page from a thanks page shown after the session finished",
             )
 
@@ -428,3 +507,45 @@ def test_a_participant_answers_in_the_browser_and_the_dashboard_follows_the_sess
         ).fetchall()
     assert cells("score") == {m: f"{v:.2f} ± n/a" for m, v in tlx_by_method}
     assert cells("rank") == {method_of[label]: f"{k}.00 ± n/a" for k, label in enumerate(order, 1)}
+
+
+def test_a_page_sending_its_answer_does_not_poll_away_from_it(
+    browser: Any, tmp_path: Path, paper_text: str
+) -> None:
+    """A slow answer: the form's own poll must not replace the page while its answer is sent.
+
+    The server stores the answer at once but sends its redirect only after
+    2.5 s, longer than the form's poll period (1 s). The poll then already
+    sees the questionnaire answered; a page that still polled would move to
+    the station page, cancel the answer's redirect and never show "Thank
+    you". The participant's next page must be the thanks page.
+    """
+    from selenium.webdriver.common.by import By
+
+    db, pf = make_study(tmp_path, paper_text)
+    answer, thanks = "/station/A/answer", "/station/A/thanks"
+    served = Served(create_app(str(db), token=TOKEN), delays={("POST", answer): 2.5})
+    with serving(served) as base:
+        browser.get(f"{base}/dashboard?token={TOKEN}")  # the cookie for the station's pages
+        session = StationSession(db, pf, GatedRunner(gated=False))
+        session.start()
+        try:
+            browser.get(f"{base}/station/A")
+            _tlx_for(browser, "block:1:1")
+            _fill_tlx(browser, dict.fromkeys(TLX_ITEMS, 50))
+            start = len(served.log)
+            browser.find_element(By.ID, "submit").click()
+
+            def pages() -> list[tuple[str, str, int]]:  # what the browser asked, but its polls
+                return [r for r in served.log[start:] if not r[1].endswith("/poll")]
+
+            _wait(
+                browser,
+                lambda d: len(pages()) >= 2,
+                "the page after the answer",
+            )
+            assert pages()[:2] == [("POST", answer, 303), ("GET", thanks, 200)]
+            assert responses(db, "P01") == [("P01", "nasa_tlx", "block:1:1", "browser")]
+        finally:
+            session.stop.set()
+            session.join(timeout=WAIT_S)
