@@ -16,7 +16,9 @@ participant, and any query parameter but ``token`` is refused (400):
 - ``GET /station/{name}/thanks``: "Thank you", then the next questionnaire;
 - ``GET /station/{name}/poll``: ``{"page": fingerprint}`` of what the page
   should show; the pages poll it every second and reload when it changes
-  (the fingerprint is an opaque HMAC: it says nothing of the study);
+  (the fingerprint is an opaque HMAC: it says nothing of the study), but a
+  form stops polling once it is submitted, so the answer's redirect to the
+  thanks page is never cut short by the poll seeing the answer stored;
 - ``POST /station/{name}/answer``: the form, with its hidden ``instrument``,
   ``occasion`` and ``csrf``. Stored (or stored already: a repeated submit
   stores nothing), 303 to the thanks page; refused by the instrument, 422
