@@ -58,6 +58,8 @@ CHROMIUM_FLAGS = (
     "--window-size=1280,1300",
 )
 WAIT_S = 60.0
+#: the station's answer and thanks routes (the tests use station A)
+ANSWER, THANKS = "/station/A/answer", "/station/A/thanks"
 
 
 def _missing(what: str) -> None:
@@ -276,36 +278,34 @@ def _fill_tlx(driver: Any, values: dict[str, int]) -> list[list[str]]:
     return fields
 
 
-def _submit(driver: Any, served: Served, station: str = "A") -> None:
+def _pages(served: Served, start: int) -> list[tuple[str, str, int]]:
+    """What the browser asked for since ``served.log[start]``, its polls left out."""
+    return [r for r in served.log[start:] if not r[1].endswith("/poll")]
+
+
+def _submit(driver: Any, served: Served) -> None:
     """Send the form; return once its answer was taken and the thank-you page reached the browser.
 
     The thank-you page moves on by itself once its poll sees another page due
     (after `study.web.app.THANKS_MS`), so it is seen either in the browser
     ("Thank you") or, if it already moved on, in the server's log: the answer
-    redirected (303), the thanks page sent, then the station page fetched by
-    the thanks page's own poll (nothing else asks for it while this waits).
+    redirected (303), the thanks page sent, then the next page its poll asked for.
     """
     from selenium.webdriver.common.by import By
 
-    here, start = f"/station/{station}", len(served.log)
+    start = len(served.log)
     driver.find_element(By.ID, "submit").click()
 
     def thanked(d: Any) -> bool:
-        log = served.log[start:]
-        answered = [i for i, r in enumerate(log) if r == ("POST", f"{here}/answer", 303)]
-        if not answered:
+        pages = _pages(served, start)
+        if pages[:2] != [("POST", ANSWER, 303), ("GET", THANKS, 200)]:
             return False
-        after = log[answered[0] + 1 :]
-        if ("GET", f"{here}/thanks", 200) not in after:
-            return False
-        moved_on = ("GET", here, 200) in after[after.index(("GET", f"{here}/thanks", 200)) :]
-        return moved_on or _read(d, "h1") == "Thank you"
+        return len(pages) > 2 or _read(d, "h1") == "Thank you"
 
     _wait(driver, thanked, "the thank-you page")
 
 
 def _tlx_for(driver: Any, occasion: str) -> None:
-
     _wait(
         driver,
         lambda d: _read(d, '[name="occasion"]', "value") == occasion,
@@ -523,8 +523,7 @@ def test_a_page_sending_its_answer_does_not_poll_away_from_it(
     from selenium.webdriver.common.by import By
 
     db, pf = make_study(tmp_path, paper_text)
-    answer, thanks = "/station/A/answer", "/station/A/thanks"
-    served = Served(create_app(str(db), token=TOKEN), delays={("POST", answer): 2.5})
+    served = Served(create_app(str(db), token=TOKEN), delays={("POST", ANSWER): 2.5})
     with serving(served) as base:
         browser.get(f"{base}/dashboard?token={TOKEN}")  # the cookie for the station's pages
         session = StationSession(db, pf, GatedRunner(gated=False))
@@ -535,16 +534,8 @@ def test_a_page_sending_its_answer_does_not_poll_away_from_it(
             _fill_tlx(browser, dict.fromkeys(TLX_ITEMS, 50))
             start = len(served.log)
             browser.find_element(By.ID, "submit").click()
-
-            def pages() -> list[tuple[str, str, int]]:  # what the browser asked, but its polls
-                return [r for r in served.log[start:] if not r[1].endswith("/poll")]
-
-            _wait(
-                browser,
-                lambda d: len(pages()) >= 2,
-                "the page after the answer",
-            )
-            assert pages()[:2] == [("POST", answer, 303), ("GET", thanks, 200)]
+            _wait(browser, lambda d: len(_pages(served, start)) >= 2, "the page after the answer")
+            assert _pages(served, start)[:2] == [("POST", ANSWER, 303), ("GET", THANKS, 200)]
             assert responses(db, "P01") == [("P01", "nasa_tlx", "block:1:1", "browser")]
         finally:
             session.stop.set()
