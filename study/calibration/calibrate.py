@@ -48,7 +48,7 @@ from study.calibration.fit import (
     traits_for,
     truncated_draws,
 )
-from study.calibration.simulate import SimTrial, simulate
+from study.calibration.simulate import SimTrial, keeps_workers, simulate
 from study.calibration.statistics import STATISTICS, pilot_trials, trial_statistics
 from study.config.protocol import ProtocolFile
 from study.errors import CalibrationError
@@ -224,6 +224,7 @@ def _compare(
     return Check(rows, points)
 
 
+@keeps_workers
 def calibrate_pilot(
     url: str,
     pf: ProtocolFile,
@@ -714,6 +715,7 @@ def read_table_one(path: Path, method: str, participants: int | None = None) -> 
     return TableRow(method, participants, values)
 
 
+@keeps_workers
 def calibrate_table_one(
     row: TableRow,
     pf: ProtocolFile,

@@ -16,25 +16,37 @@ last (up to `MEMO_TRIALS`) are kept and not simulated again: a whole
 calibration after a DC-only one of the same pilot (its DC stage is the
 same trials) or a refinement step back at a point already run costs
 nothing for them.
+
+Within `kept_workers` (a calibration runs inside one), the worker processes
+of one call are kept for the next with the same protocol and number of
+workers: a calibration calls `simulate` about ten times, and each new pool
+cost every worker about a second of start-up (imports, the PyBullet client).
 """
 
 from __future__ import annotations
 
+import functools
+import math
 import multiprocessing as mp
 import threading
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, ParamSpec, TypeVar
 
 import numpy as np
 
 from study.calibration.statistics import TrialRecord, trial_statistics
 from study.config.protocol import ProtocolFile
 from study.participants.traits import ParticipantTraits
-from study.record.schema import SAMPLE_COLUMNS
+from study.record.recorder import TrialRecorder
+from study.record.schema import PHASES, SAMPLE_COLUMNS
 from study.runtime.dryrun import one_thread_per_worker
+
+if TYPE_CHECKING:
+    from ngsc.controllers import ControlOutput
 
 #: trials sent to a worker at a time (fewer round trips; still a smooth progress bar)
 _CHUNK = 8
@@ -84,7 +96,6 @@ class _Simulator:
         return ParticipantScript(person, spec.joystick)
 
     def run(self, trial: SimTrial) -> dict[str, float]:
-        from study.record.recorder import TrialRecorder
         from study.runtime.runner import TrialSpec
 
         pf, p = self.pf, self.pf.protocol
@@ -112,11 +123,9 @@ class _Simulator:
             rules=pf.task_rules,
             camera=p.display,
         )
-        recorder = TrialRecorder(None, 1)
+        recorder = StatisticsRecorder()
         outcome = self.runner.run(spec, recorder)
-        record = record_from_buffer(
-            recorder.samples,
-            recorder.events,
+        record = recorder.record(
             trial.method,
             trial.environment,
             outcome.duration_s,
@@ -128,6 +137,54 @@ class _Simulator:
 
     def close(self) -> None:
         self.runner.close()
+
+
+class StatisticsRecorder(TrialRecorder):
+    """A never-written `TrialRecorder` that keeps of each control step what statistics read.
+
+    A calibration simulates about 10,000 trials and keeps only their
+    `study.calibration.statistics`, which read the time, the reached
+    position and the user's and executed planar commands of each step, and
+    the events. Those values, checked finite as the full row checks them,
+    are all `record_control` keeps (`rows`); building the full row (the
+    beliefs and extras as JSON, F^-1, the robot's action) cost about a tenth
+    of a direct-control trial. `record` gives the `TrialRecord` that
+    `record_from_buffer` makes of a full recorder's buffer of the same trial.
+    The events are kept as the full recorder keeps them.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(None, 1)
+        #: per control step (t_s, x_m, y_m, user_vx, user_vy, cmd_vx, cmd_vy)
+        self.rows: list[tuple[float, ...]] = []
+
+    def record_control(
+        self,
+        *,
+        t_s: float,
+        phase: str,
+        pose: Sequence[float] | np.ndarray,
+        output: ControlOutput,
+        grasped: bool,
+        obstacle_distance_m: float,
+        loop_period_s: float | None,
+    ) -> None:
+        if phase not in PHASES:
+            raise ValueError(f"sample phase must be 'pick' or 'place', got {phase!r}")
+        x, y, _ = np.asarray(pose, dtype=float).tolist()
+        ux, uy, _ = np.asarray(output.user_command, dtype=float).tolist()
+        cx, cy, _ = np.asarray(output.command, dtype=float).tolist()
+        row = (float(t_s), x, y, ux, uy, cx, cy)
+        if not all(map(math.isfinite, row)):
+            raise ValueError(f"a control step's time, position or command is not finite: {row}")
+        self.rows.append(row)
+
+    def record(
+        self, method: str, environment: str, duration_s: float | None, *, success: bool = True
+    ) -> TrialRecord:
+        """The trial's `TrialRecord` (as `record_from_buffer` of the full buffer)."""
+        rows = np.array(self.rows, dtype=float).reshape(-1, 7)
+        return _trial_record(rows, self.events, method, environment, duration_s, success)
 
 
 def record_from_buffer(
@@ -155,6 +212,18 @@ def record_from_buffer(
         ],
         dtype=float,
     ).reshape(-1, 7)
+    return _trial_record(rows, events, method, environment, duration_s, success)
+
+
+def _trial_record(
+    rows: np.ndarray,
+    events: Sequence[dict[str, Any]],
+    method: str,
+    environment: str,
+    duration_s: float | None,
+    success: bool,
+) -> TrialRecord:
+    """The `TrialRecord` of rows (t_s, x_m, y_m, user_vx, user_vy, cmd_vx, cmd_vy)."""
     return TrialRecord(
         participant="simulated",
         method=method,
@@ -206,6 +275,45 @@ def forget_simulated_trials() -> None:
     """Drop the statistics `simulate` keeps (the next call simulates every trial)."""
     with _MEMO_LOCK:
         _MEMO.clear()
+
+
+#: per thread, the worker pools kept by the innermost `kept_workers` (absent outside one)
+_KEPT = threading.local()
+
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+@contextmanager
+def kept_workers() -> Iterator[None]:
+    """Keep `simulate`'s worker processes from one call to the next until the block ends.
+
+    Pools are kept per protocol (its hash) and number of workers, for this
+    thread; at the end of the outermost block they are shut down. A pool
+    whose call failed is not kept. The statistics are the same with or
+    without it: a trial's depend on the protocol and the `SimTrial` alone.
+    """
+    if getattr(_KEPT, "pools", None) is not None:  # an outer block keeps them
+        yield
+        return
+    _KEPT.pools = {}
+    try:
+        yield
+    finally:
+        pools, _KEPT.pools = _KEPT.pools, None
+        for pool in pools.values():
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def keeps_workers(func: Callable[P, R]) -> Callable[P, R]:
+    """``func`` run inside `kept_workers`."""
+
+    @functools.wraps(func)
+    def run(*args: P.args, **kwargs: P.kwargs) -> R:
+        with kept_workers():
+            return func(*args, **kwargs)
+
+    return run
 
 
 def _init(pf: ProtocolFile) -> None:
@@ -266,24 +374,34 @@ def _simulate(
         finally:
             simulator.close()
         return [o for o in out if o is not None]
-    with (
-        one_thread_per_worker(),
-        ProcessPoolExecutor(
+    kept: dict[tuple[str, int], ProcessPoolExecutor] | None = getattr(_KEPT, "pools", None)
+    key = (pf.hash, workers)
+    pool = kept.pop(key, None) if kept is not None else None
+    if pool is None:
+        pool = ProcessPoolExecutor(
             max_workers=workers,
             mp_context=mp.get_context("spawn"),
             initializer=_init,
             initargs=(pf,),
-        ) as pool,
-    ):
-        futures = [
-            pool.submit(_run_chunk, start, trials[start : start + _CHUNK])
-            for start in range(0, len(trials), _CHUNK)
-        ]
+        )
+    try:
+        with one_thread_per_worker():  # the workers start at their first task
+            futures = [
+                pool.submit(_run_chunk, start, trials[start : start + _CHUNK])
+                for start in range(0, len(trials), _CHUNK)
+            ]
         for future in as_completed(futures):
             start, stats = future.result()
             out[start : start + len(stats)] = stats
             if progress is not None:
                 progress(len(stats))
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    if kept is not None:
+        kept[key] = pool
+    else:
+        pool.shutdown(wait=True)
     missing = [i for i, o in enumerate(out) if o is None]
     if missing:  # every future returned or raised above; this would be a bug
         raise RuntimeError(f"simulated trials without statistics: {missing[:5]}")

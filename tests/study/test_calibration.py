@@ -635,3 +635,75 @@ def test_trials_simulated_once_are_not_simulated_again(monkeypatch) -> None:
         assert runs[-1] == trials[1]
     finally:
         S.forget_simulated_trials()
+
+
+def test_kept_workers_serve_the_next_call_and_stop_at_the_blocks_end() -> None:
+    """Within `kept_workers` the next `simulate` call runs on the last one's worker processes,
+    with the statistics one process gives; a failed call's workers are not kept; at the end
+    of the outermost block the workers stop."""
+    from study.calibration import simulate as S
+    from study.config.protocol import load_protocol
+
+    pf = load_protocol(REPO / "protocols" / "ngsc_2020.toml")
+    people = PopulationSpec().sample_many(2 * S._CHUNK + 2, np.random.default_rng(8))
+    trials = [S.SimTrial(p, "DC", "E1", (11, i)) for i, p in enumerate(people)]
+    half = len(trials) // 2  # each half more than a chunk: the pool's path
+    alone = S._simulate(pf, trials, workers=1, progress=None)
+    key = (pf.hash, 2)
+    with S.kept_workers():
+        first = S._simulate(pf, trials[:half], workers=2, progress=None)
+        pool = S._KEPT.pools[key]
+        workers = dict(pool._processes)
+        assert len(workers) == 2
+        with S.kept_workers():  # an inner block leaves them to the outer one
+            second = S._simulate(pf, trials[half:], workers=2, progress=None)
+        assert S._KEPT.pools[key] is pool
+        assert dict(pool._processes) == workers  # the same processes, none started
+        assert all(p.is_alive() for p in workers.values())
+        bad = replace(trials[0], environment="no such environment")
+        with pytest.raises(KeyError):
+            S._simulate(pf, [bad] * (S._CHUNK + 1), workers=2, progress=None)
+        assert key not in S._KEPT.pools
+        assert all(not p.is_alive() for p in workers.values())
+        third = S._simulate(pf, trials[:half], workers=2, progress=None)
+        restarted = dict(S._KEPT.pools[key]._processes)
+        assert set(restarted).isdisjoint(workers)
+    # repr: the same floats bit for bit, and a statistic without a value (nan) is one
+    assert repr(first + second) == repr(alone)
+    assert repr(third) == repr(first)
+    assert getattr(S._KEPT, "pools", None) is None
+    assert all(not p.is_alive() for p in restarted.values())
+
+
+def test_the_statistics_recorder_gives_the_full_recorders_statistics(monkeypatch) -> None:
+    """Calibration's trials keep only what statistics read (`StatisticsRecorder`); every
+    method's trials give the statistics of the full recorder's buffer, bit for bit."""
+    from study.calibration import simulate as S
+    from study.config.protocol import load_protocol
+    from study.record.recorder import TrialRecorder
+
+    class Full(TrialRecorder):
+        def __init__(self) -> None:
+            super().__init__(None, 1)
+
+        def record(self, method, environment, duration_s, *, success=True):
+            return S.record_from_buffer(
+                self.samples, self.events, method, environment, duration_s, success=success
+            )
+
+    pf = load_protocol(REPO / "protocols" / "ngsc_2020.toml")
+    people = PopulationSpec().sample_many(4, np.random.default_rng(12))
+    methods = ("DC", "NG", "LB", "OA")
+    trials = [
+        S.SimTrial(p, m, e, (13, i))
+        for i, (p, m, e) in enumerate(zip(people, methods, ("E1", "E2", "E3", "E4"), strict=True))
+    ]
+    simulator = S._Simulator(pf)
+    try:
+        lean = [simulator.run(t) for t in trials]
+        monkeypatch.setattr(S, "StatisticsRecorder", Full)
+        full = [simulator.run(t) for t in trials]
+    finally:
+        simulator.close()
+    assert all(s["duration_s"] > 0 for s in lean)
+    assert repr(lean) == repr(full)
