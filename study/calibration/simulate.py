@@ -183,6 +183,11 @@ class StatisticsRecorder(TrialRecorder):
         self, method: str, environment: str, duration_s: float | None, *, success: bool = True
     ) -> TrialRecord:
         """The trial's `TrialRecord` (as `record_from_buffer` of the full buffer)."""
+        if self.samples:  # a runner that called `sample`: those steps are not in `rows`
+            raise RuntimeError(
+                f"{len(self.samples)} control steps were recorded with sample(), which a"
+                " StatisticsRecorder does not read; record them with record_control"
+            )
         rows = np.array(self.rows, dtype=float).reshape(-1, 7)
         return _trial_record(rows, self.events, method, environment, duration_s, success)
 

@@ -707,3 +707,12 @@ def test_the_statistics_recorder_gives_the_full_recorders_statistics(monkeypatch
         simulator.close()
     assert all(s["duration_s"] > 0 for s in lean)
     assert repr(lean) == repr(full)
+    # a step it would not keep is an error, not a gap in the statistics
+    recorder = S.StatisticsRecorder()
+    recorder.sample(
+        t_s=0.0, phase="pick", pose=[0.1, 0.1, 0.0], user=[0.0] * 3, command=[0.0] * 3,
+        robot_action=None, alpha=0.0, f_inv=np.eye(2), beliefs=[1.0], grasped=False,
+        obstacle_distance_m=0.1, loop_period_s=None,
+    )  # fmt: skip
+    with pytest.raises(RuntimeError, match="recorded with sample"):
+        recorder.record("DC", "E1", 1.0)
