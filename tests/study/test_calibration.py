@@ -708,6 +708,7 @@ def test_the_statistics_recorder_gives_the_full_recorders_statistics(monkeypatch
     assert all(s["duration_s"] > 0 for s in lean)
     assert repr(lean) == repr(full)
     # a step it would not keep is an error, not a gap in the statistics
+    monkeypatch.undo()
     recorder = S.StatisticsRecorder()
     recorder.sample(
         t_s=0.0, phase="pick", pose=[0.1, 0.1, 0.0], user=[0.0] * 3, command=[0.0] * 3,
