@@ -42,7 +42,7 @@ from study.calibration.statistics import TrialRecord, trial_statistics
 from study.config.protocol import ProtocolFile
 from study.participants.traits import ParticipantTraits
 from study.record.recorder import TrialRecorder
-from study.record.schema import PHASES, SAMPLE_COLUMNS
+from study.record.schema import PHASES
 from study.runtime.dryrun import one_thread_per_worker
 
 if TYPE_CHECKING:
@@ -50,8 +50,6 @@ if TYPE_CHECKING:
 
 #: trials sent to a worker at a time (fewer round trips; still a smooth progress bar)
 _CHUNK = 8
-_NAMES = [c.name for c in SAMPLE_COLUMNS]
-_COLUMN = {name: i for i, name in enumerate(_NAMES)}
 
 
 @dataclass(frozen=True)
@@ -148,8 +146,7 @@ class StatisticsRecorder(TrialRecorder):
     the events. Those values, checked finite as the full row checks them,
     are all `record_control` keeps (`rows`); building the full row (the
     beliefs and extras as JSON, F^-1, the robot's action) cost about a tenth
-    of a direct-control trial. `record` gives the `TrialRecord` that
-    `record_from_buffer` makes of a full recorder's buffer of the same trial.
+    of a direct-control trial. `record` gives the trial's `TrialRecord`.
     The events are kept as the full recorder keeps them.
     """
 
@@ -182,66 +179,26 @@ class StatisticsRecorder(TrialRecorder):
     def record(
         self, method: str, environment: str, duration_s: float | None, *, success: bool = True
     ) -> TrialRecord:
-        """The trial's `TrialRecord` (as `record_from_buffer` of the full buffer)."""
+        """The trial's `TrialRecord`: its kept steps and events."""
         if self.samples:  # a runner that called `sample`: those steps are not in `rows`
             raise RuntimeError(
                 f"{len(self.samples)} control steps were recorded with sample(), which a"
                 " StatisticsRecorder does not read; record them with record_control"
             )
         rows = np.array(self.rows, dtype=float).reshape(-1, 7)
-        return _trial_record(rows, self.events, method, environment, duration_s, success)
-
-
-def record_from_buffer(
-    samples: Sequence[Sequence[Any]],
-    events: Sequence[dict[str, Any]],
-    method: str,
-    environment: str,
-    duration_s: float | None,
-    *,
-    success: bool = True,
-) -> TrialRecord:
-    """A `TrialRecord` from a recorder's buffered sample rows and events."""
-    rows = np.array(
-        [
-            [
-                r[_COLUMN["t_s"]],
-                r[_COLUMN["x_m"]],
-                r[_COLUMN["y_m"]],
-                r[_COLUMN["user_vx"]],
-                r[_COLUMN["user_vy"]],
-                r[_COLUMN["cmd_vx"]],
-                r[_COLUMN["cmd_vy"]],
-            ]
-            for r in samples
-        ],
-        dtype=float,
-    ).reshape(-1, 7)
-    return _trial_record(rows, events, method, environment, duration_s, success)
-
-
-def _trial_record(
-    rows: np.ndarray,
-    events: Sequence[dict[str, Any]],
-    method: str,
-    environment: str,
-    duration_s: float | None,
-    success: bool,
-) -> TrialRecord:
-    """The `TrialRecord` of rows (t_s, x_m, y_m, user_vx, user_vy, cmd_vx, cmd_vy)."""
-    return TrialRecord(
-        participant="simulated",
-        method=method,
-        environment=environment,
-        duration_s=float("nan") if duration_s is None else float(duration_s),
-        t_s=rows[:, 0],
-        x_m=rows[:, 1],
-        y_m=rows[:, 2],
-        user_xy=rows[:, 3:5],
-        cmd_xy=rows[:, 5:7],
-        events=tuple((float(e["t_s"]), str(e["kind"]), str(e["detail"])) for e in events),
-        success=success,
-    )
+        return TrialRecord(
+            participant="simulated",
+            method=method,
+            environment=environment,
+            duration_s=float("nan") if duration_s is None else float(duration_s),
+            t_s=rows[:, 0],
+            x_m=rows[:, 1],
+            y_m=rows[:, 2],
+            user_xy=rows[:, 3:5],
+            cmd_xy=rows[:, 5:7],
+            events=tuple((float(e["t_s"]), str(e["kind"]), str(e["detail"])) for e in self.events),
+            success=success,
+        )
 
 
 _WORKER: _Simulator | None = None

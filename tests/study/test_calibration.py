@@ -682,14 +682,20 @@ def test_the_statistics_recorder_gives_the_full_recorders_statistics(monkeypatch
     from study.config.protocol import load_protocol
     from study.record.recorder import TrialRecorder
 
+    lean_recorder = S.StatisticsRecorder
+    columns = ("t_s", "x_m", "y_m", "user_vx", "user_vy", "cmd_vx", "cmd_vy")
+
     class Full(TrialRecorder):
+        """The full recorder; its record: those columns of its stored rows, and its events."""
+
         def __init__(self) -> None:
             super().__init__(None, 1)
 
         def record(self, method, environment, duration_s, *, success=True):
-            return S.record_from_buffer(
-                self.samples, self.events, method, environment, duration_s, success=success
-            )
+            lean = lean_recorder()
+            lean.rows = [tuple(row[c] for c in columns) for row in self.sample_dicts()]
+            lean.events = self.events
+            return lean.record(method, environment, duration_s, success=success)
 
     pf = load_protocol(REPO / "protocols" / "ngsc_2020.toml")
     people = PopulationSpec().sample_many(4, np.random.default_rng(12))
