@@ -85,7 +85,7 @@ import tempfile
 import time
 import tomllib
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -754,7 +754,14 @@ def run_sweep(
                 if dryrun.has_study(url):
                     dryrun.check_same_study(url, cohort.protocol)
                 else:
-                    init_study(str(db), cohort.protocol, allow_unbalanced=True, simulated=True)
+                    # the study records where its protocol file is: this one, whatever the
+                    # working directory (the plan's path is relative to the sweep's folder)
+                    init_study(
+                        str(db),
+                        replace(cohort.protocol, source_path=str(target.resolve())),
+                        allow_unbalanced=True,
+                        simulated=True,
+                    )
                 engine = storage.open_engine(str(db))
                 engines[cohort.rel_dir] = engine
                 left = cohort_state(engine)

@@ -232,6 +232,10 @@ def test_scripted_sweep_stores_every_trial_once_and_resumes(tmp_path: Path) -> N
         n, distinct = completed_once(db)
         assert n == distinct == scheduled(db) == 4 * 20, (cohort.rel_dir, n, distinct)
         assert (out / cohort.rel_dir / "protocol.toml").read_text() == cohort.protocol.toml_text
+        # the study records its protocol file where it is, not under the working directory
+        with sqlite3.connect(db) as conn:
+            (source,) = conn.execute("SELECT source_path FROM protocols").fetchone()
+        assert source == str((out / cohort.rel_dir / "protocol.toml").resolve())
     assert first
     again = sw.run_sweep(plan, out, workers=1, runner_factory=dryrun_faults.scripted)
     assert again.tasks == 0 and again.trials_stored == 0 and again.complete
