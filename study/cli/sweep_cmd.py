@@ -64,9 +64,10 @@ def sweep(
 
     Each cell of the grid, with each replicate seed, is one cohort: a whole
     dry-run of the cell's protocol (cells/<cell>/<replicate>/protocol.toml,
-    the same samples as `study dry-run --protocol` of that file). Each
-    participant is one task; the workers return their trials and this
-    process stores them. Run the same command again to resume.
+    the same samples and questionnaire answers as `study dry-run --protocol`
+    of that file). Each participant is one task; the workers return its
+    trials and answers, and this process stores them. Run the same command
+    again to resume.
 
     Example: study sweep sweep.toml --out sweeps/ng-floor --workers 2
     """

@@ -94,12 +94,15 @@ def store_response(
     score: float | None,
     source: str,
     protocol_hash: str,
+    submitted_at: dt.datetime | None = None,
 ) -> Stored:
     """Store one answered questionnaire once (module docstring).
 
     ``items`` are (item, value, method) rows (`study.record.schema`'s
-    ``response_items``). Raises `KeyError` for an unknown participant,
-    `ValueError` for a source outside `RESPONSE_SOURCES`.
+    ``response_items``). ``submitted_at`` is when it was answered (default
+    now; a sweep stores its worker's answers with the worker's time).
+    Raises `KeyError` for an unknown participant, `ValueError` for a source
+    outside `RESPONSE_SOURCES`.
     """
     if source not in RESPONSE_SOURCES:
         raise ValueError(f"source must be one of {', '.join(RESPONSE_SOURCES)}, got {source!r}")
@@ -131,7 +134,7 @@ def store_response(
                         score=score,
                         source=source,
                         protocol_hash=protocol_hash,
-                        submitted_at=utcnow(),
+                        submitted_at=utcnow() if submitted_at is None else submitted_at,
                     )
                     .returning(Response.id)
                 ).scalar_one()

@@ -36,23 +36,28 @@ cell's settings and ``seed = base seed + r`` (replicate 0 keeps the base
 seed), written to ``DIR/cells/c01/r00/protocol.toml``, its database beside
 it. The cohort is exactly the dry-run of that protocol file: ``study
 dry-run --protocol DIR/cells/c01/r00/protocol.toml`` stores the same
-samples (`study.runtime.dryrun`: a simulated trial is a function of its
-protocol, participant and schedule index).
+samples and the same simulated questionnaire answers
+(`study.runtime.dryrun`: a simulated trial is a function of its protocol,
+participant and schedule index, and so are the answers).
 
 Work and storage
 ----------------
 Each participant of each cohort is one Dask task (`simulate_participant`).
 The task runs the participant's whole schedule with the dry-run's own
 runner and session, into a temporary database on the worker's own disk,
-and returns the attempts (rows, samples, events); the sweep's process
-(the Dask client) writes them into the cohort's database
-(`store_participant`). Workers never need the client's disk, and the
-client is the only writer of the cohort databases.
+and returns the attempts (rows, samples, events) and the questionnaire
+answers; the sweep's process (the Dask client) writes them into the
+cohort's database (`store_participant`, `store_responses`). Workers never
+need the client's disk, and the client is the only writer of the cohort
+databases. A participant is done when every trial is completed and no
+questionnaire is due (`cohort_state`).
 
 - **Resume.** Run the same command again with the same ``--out``: the
-  manifest and the sweep file must match; participants whose trials are
-  all completed get no task, and a returned trial whose schedule index is
-  already completed in the cohort's database is not stored again.
+  manifest and the sweep file must match; participants who are done get
+  no task, and a returned trial whose schedule index is already completed
+  in the cohort's database, or an answer already stored for its occasion,
+  is not stored again. A sweep stopped between a participant's trials and
+  its answers runs that participant again and stores only the answers.
 - **A lost worker.** Dask runs its tasks again on another worker
   (``distributed.scheduler.allowed-failures`` times; then the participant
   is reported as failed and the others go on). A result is stored only
@@ -63,7 +68,7 @@ client is the only writer of the cohort databases.
 ``DIR/manifest.json`` describes the sweep (format 1: name, base protocol
 and hash, grid, fixed, replicates, and per cell its settings and cohorts
 with their seed, folder, protocol hash, participants and whether every
-scheduled trial is completed); `analysis.sweep` and `analysis.power`
+participant is done); `analysis.sweep` and `analysis.power`
 read it. It is written before any task runs and rewritten as cohorts
 complete.
 
@@ -101,6 +106,8 @@ from study.record.schema import (
     SAMPLE_COLUMN_NAMES,
     Event,
     Participant,
+    Response,
+    ResponseItem,
     Sample,
     Trial,
 )
@@ -416,6 +423,28 @@ class ParticipantResult:
     peak_rss_mib: float | None = None
     host: str = ""
     pid: int = 0
+    #: its simulated questionnaire answers in the order they were given: each the
+    #: ``responses`` columns `RESPONSE_COLUMNS` and ``items``, its (item, value, method) rows
+    responses: list[dict[str, Any]] = field(default_factory=list)
+
+
+#: the ``responses`` columns a worker's answer carries to the client (its trial is found by
+#: ``schedule_index`` in the client's database)
+RESPONSE_COLUMNS = (
+    "instrument",
+    "after",
+    "set_index",
+    "block_index",
+    "schedule_index",
+    "method",
+    "method_label",
+    "kind",
+    "scale",
+    "score",
+    "source",
+    "protocol_hash",
+    "submitted_at",
+)
 
 
 def simulate_participant(
@@ -447,6 +476,7 @@ def simulate_participant(
         engine = storage.open_engine(db)
         try:
             attempts = read_attempts(engine, code)
+            responses = read_responses(engine, code)
         finally:
             engine.dispose()
     return ParticipantResult(
@@ -458,6 +488,7 @@ def simulate_participant(
         peak_rss_mib=peak_rss_mib(),
         host=socket.gethostname(),
         pid=os.getpid(),
+        responses=responses,
     )
 
 
@@ -512,6 +543,32 @@ def read_attempts(
             out.append(
                 (t.schedule_index, {c: getattr(t, c) for c in ATTEMPT_COLUMNS}, samples, events)
             )
+    return out
+
+
+def read_responses(engine: Engine, code: str) -> list[dict[str, Any]]:
+    """Participant ``code``'s questionnaire answers (`ParticipantResult.responses`), in the
+    order they were stored."""
+    table, items = Response.__table__, ResponseItem.__table__
+    with engine.connect() as conn:
+        pid = conn.execute(select(Participant.id).where(Participant.code == code)).scalar_one()
+        rows = conn.execute(
+            select(table.c.id, *(table.c[c] for c in RESPONSE_COLUMNS))
+            .where(table.c.participant_id == pid)
+            .order_by(table.c.id)
+        ).all()
+        out = []
+        for row in rows:
+            answer = {c: row._mapping[c] for c in RESPONSE_COLUMNS}
+            answer["items"] = [
+                (str(i), float(v), m)
+                for i, v, m in conn.execute(
+                    select(items.c.item, items.c.value, items.c.method)
+                    .where(items.c.response_id == row.id)
+                    .order_by(items.c.item)
+                )
+            ]
+            out.append(answer)
     return out
 
 
@@ -571,12 +628,75 @@ def store_participant(engine: Engine, result: ParticipantResult) -> int:
             final=final,
         )
         stored += 1
+    store_responses(engine, result)
     return stored
 
 
-def cohort_state(engine: Engine) -> dict[str, int]:
-    """Per participant code, its scheduled trials not completed (0: the participant is done)."""
+def store_responses(engine: Engine, result: ParticipantResult) -> int:
+    """Write a worker's questionnaire answers of one participant into the cohort's database;
+    how many were new.
+
+    Each is stored as the session stores an answer (`study.record.answers.store_response`:
+    once per participant, instrument and occasion, so a result delivered twice stores it
+    once), about the completed trial of its schedule index in this database, with the time
+    the worker's participant gave it.
+    """
+    from study.record.answers import Occasion, store_response
+
+    if not result.responses:
+        return 0
+    with Session(engine) as session:
+        completed = dict(
+            session.execute(
+                select(Trial.schedule_index, Trial.id)
+                .join(Participant, Participant.id == Trial.participant_id)
+                .where(Participant.code == result.code, Trial.status == "completed")
+            ).all()
+        )
+    new = 0
+    for answer in result.responses:
+        index = answer["schedule_index"]
+        if index is not None and index not in completed:
+            raise SweepError(
+                f"{result.code}: an answer about trial {index} ({answer['instrument']}), which"
+                " is not completed in the cohort's database"
+            )
+        occasion = Occasion(
+            str(answer["after"]),
+            answer["set_index"],
+            answer["block_index"],
+            index,
+            None if index is None else completed[index],
+            answer["method"],
+            answer["method_label"],
+        )
+        stored = store_response(
+            engine,
+            participant=result.code,
+            instrument=str(answer["instrument"]),
+            occasion=occasion,
+            kind=str(answer["kind"]),
+            scale=str(answer["scale"]),
+            items=answer["items"],
+            score=answer["score"],
+            source=str(answer["source"]),
+            protocol_hash=str(answer["protocol_hash"]),
+            submitted_at=answer["submitted_at"],
+        )
+        new += stored.created
+    return new
+
+
+def cohort_state(engine: Engine, pf: ProtocolFile | None = None) -> dict[str, int]:
+    """Per participant code, its scheduled trials not completed and, given the cohort's
+    protocol ``pf``, its questionnaires due and not answered (0: the participant is done).
+
+    A participant whose trials were stored but not its answers (a sweep stopped in
+    between) is not done: its task runs again, and only the answers are new.
+    """
     from sqlalchemy import func
+
+    from study.runtime import questionnaires
 
     with Session(engine) as session:
         rows = session.execute(
@@ -587,7 +707,11 @@ def cohort_state(engine: Engine) -> dict[str, int]:
         ).all()
         codes = session.scalars(select(Participant.code).order_by(Participant.code)).all()
     left = {code: int(n) for code, n in rows}
-    return {code: left.get(code, 0) for code in codes}
+    state = {code: left.get(code, 0) for code in codes}
+    if pf is not None and pf.protocol.questionnaires is not None:
+        for code in codes:
+            state[code] += len(questionnaires.due(engine, pf, code))
+    return state
 
 
 # --------------------------------------------------------------------------- running a sweep
@@ -741,6 +865,7 @@ def run_sweep(
         out.mkdir(parents=True, exist_ok=True)
         (out / "sweep.toml").write_text(plan.sweep_text)
         engines: dict[str, Engine] = {}
+        protocols = {cohort.rel_dir: cohort.protocol for _cell, cohort in plan.cohorts}
         pending: list[tuple[CohortPlan, str]] = []
         try:
             for _cell, cohort in plan.cohorts:
@@ -764,17 +889,17 @@ def run_sweep(
                     )
                 engine = storage.open_engine(str(db))
                 engines[cohort.rel_dir] = engine
-                left = cohort_state(engine)
+                left = cohort_state(engine, cohort.protocol)
                 dryrun.write_traits(folder / "participants.json", cohort.protocol, list(left))
                 pending += [(cohort, code) for code, n in left.items() if n > 0]
-            _write_json(out / "manifest.json", plan.manifest(_complete(engines)))
+            _write_json(out / "manifest.json", plan.manifest(_complete(engines, protocols)))
             total = len(pending)
             result.tasks = total
             echo(
                 f"sweep {plan.name}: {len(plan.cells)} cells x {plan.replicates} replicates,"
                 f" {total} participant tasks to run"
                 + (
-                    f" (resumed; {_n_done(engines)} participants already complete)"
+                    f" (resumed; {_n_done(engines, protocols)} participants already complete)"
                     if resumed
                     else ""
                 )
@@ -818,16 +943,18 @@ def run_sweep(
                     done += 1
                     if progress is not None:
                         progress(done, total)
-                    if _cohort_done(engines[cohort.rel_dir]):
-                        _write_json(out / "manifest.json", plan.manifest(_complete(engines)))
+                    if _cohort_done(engines[cohort.rel_dir], cohort.protocol):
+                        _write_json(
+                            out / "manifest.json", plan.manifest(_complete(engines, protocols))
+                        )
             except BaseException:
                 client.cancel(list(futures))
                 raise
             result.worker_peak_rss_mib = peak
         finally:
             with contextlib.suppress(Exception):
-                _write_json(out / "manifest.json", plan.manifest(_complete(engines)))
-            states = {rel: cohort_state(e) for rel, e in engines.items()}
+                _write_json(out / "manifest.json", plan.manifest(_complete(engines, protocols)))
+            states = {rel: cohort_state(e, protocols[rel]) for rel, e in engines.items()}
             for engine in engines.values():
                 engine.dispose()
     for cell, cohort in plan.cohorts:
@@ -847,17 +974,22 @@ def run_sweep(
     return result
 
 
-def _cohort_done(engine: Engine) -> bool:
-    left = cohort_state(engine)
+def _cohort_done(engine: Engine, pf: ProtocolFile) -> bool:
+    left = cohort_state(engine, pf)
     return bool(left) and all(n == 0 for n in left.values())
 
 
-def _complete(engines: Mapping[str, Engine]) -> dict[str, bool]:
-    return {rel: _cohort_done(e) for rel, e in engines.items()}
+def _complete(
+    engines: Mapping[str, Engine], protocols: Mapping[str, ProtocolFile]
+) -> dict[str, bool]:
+    return {rel: _cohort_done(e, protocols[rel]) for rel, e in engines.items()}
 
 
-def _n_done(engines: Mapping[str, Engine]) -> int:
-    return sum(sum(1 for n in cohort_state(e).values() if n == 0) for e in engines.values())
+def _n_done(engines: Mapping[str, Engine], protocols: Mapping[str, ProtocolFile]) -> int:
+    return sum(
+        sum(1 for n in cohort_state(e, protocols[rel]).values() if n == 0)
+        for rel, e in engines.items()
+    )
 
 
 def summary_lines(result: SweepResult) -> list[str]:

@@ -13,6 +13,7 @@ cohort's protocol file.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import signal
@@ -27,6 +28,7 @@ import pytest
 from typer.testing import CliRunner
 
 from study.cli import app
+from study.config.protocol import ProtocolFile
 from study.errors import SweepError
 from study.record.verify import sample_digest
 from study.runtime import sweep as sw
@@ -76,6 +78,35 @@ def scheduled(db: Path) -> int:
 def sample_hash(db: Path) -> tuple[str, int]:
     """The digest of the completed trials' samples (`study.record.verify.sample_digest`)."""
     return sample_digest(db)
+
+
+def answers(db: Path) -> list[tuple[object, ...]]:
+    """Every questionnaire answer in ``db`` with its items, by participant and occasion,
+    its trial named by schedule index (ids differ between databases)."""
+    with sqlite3.connect(db) as conn:
+        rows = conn.execute(
+            "SELECT p.code, r.instrument, r.occasion, r.after, r.set_index, r.block_index,"
+            " r.schedule_index, t.schedule_index, t.status, r.method, r.method_label, r.kind,"
+            " r.scale, r.score, r.source, r.protocol_hash,"
+            " (SELECT group_concat(i.item || '=' || i.value || '/' || ifnull(i.method, ''), ' ')"
+            "  FROM (SELECT * FROM response_items WHERE response_id = r.id ORDER BY item) i)"
+            " FROM responses r JOIN participants p ON p.id = r.participant_id"
+            " LEFT JOIN trials t ON t.id = r.trial_id ORDER BY p.code, r.instrument, r.occasion"
+        ).fetchall()
+    return [tuple(r) for r in rows]
+
+
+def answers_due(db: Path, pf: ProtocolFile) -> dict[str, int]:
+    """Per participant, the questionnaires due and not answered in ``db``."""
+    from study.record import database as storage
+    from study.runtime import questionnaires
+
+    engine = storage.open_engine(str(db))
+    try:
+        codes = [c for (c,) in sqlite3.connect(db).execute("SELECT code FROM participants")]
+        return {c: len(questionnaires.due(engine, pf, c)) for c in codes}
+    finally:
+        engine.dispose()
 
 
 # --------------------------------------------------------------------------- sweep files
@@ -232,6 +263,12 @@ def test_scripted_sweep_stores_every_trial_once_and_resumes(tmp_path: Path) -> N
         n, distinct = completed_once(db)
         assert n == distinct == scheduled(db) == 4 * 20, (cohort.rel_dir, n, distinct)
         assert (out / cohort.rel_dir / "protocol.toml").read_text() == cohort.protocol.toml_text
+        # the simulated participants' questionnaire answers reach the cohort's database too:
+        # nothing is left due, and each answer about a trial names its completed attempt
+        stored_answers = answers(db)
+        assert stored_answers and all(n == 0 for n in answers_due(db, cohort.protocol).values())
+        assert all(a[7] == a[6] and a[8] == "completed" for a in stored_answers if a[6] is not None)
+        assert len({(a[0], a[1], a[2]) for a in stored_answers}) == len(stored_answers)
         # the study records its protocol file where it is, not under the working directory
         with sqlite3.connect(db) as conn:
             (source,) = conn.execute("SELECT source_path FROM protocols").fetchone()
@@ -251,17 +288,28 @@ def test_a_result_delivered_twice_is_stored_once(tmp_path: Path) -> None:
         cohort.protocol.toml_text, cohort.protocol.source_path, "S02", dryrun_faults.scripted
     )
     assert result.error is None and len(result.attempts) == 20
+    assert result.responses
     db = tmp_path / "cohort.db"
     init_study(str(db), cohort.protocol, allow_unbalanced=True, simulated=True)
     engine = storage.open_engine(str(db))
+    pf = cohort.protocol
     try:
-        assert sw.store_participant(engine, result) == 20
-        assert sw.store_participant(engine, result) == 0
+        # the trials stored without the answers (a sweep stopped in between): not done
+        without = dataclasses.replace(result, responses=[])
+        assert sw.store_participant(engine, without) == 20
         assert sw.cohort_state(engine)["S02"] == 0
+        assert sw.cohort_state(engine, pf)["S02"] == len(result.responses) > 0
+        # the task run again stores only the answers, and a third delivery nothing
+        assert sw.store_participant(engine, result) == 0
+        assert sw.cohort_state(engine, pf)["S02"] == 0
+        assert sw.store_responses(engine, result) == 0
         assert sw.cohort_state(engine)["S01"] == 20
     finally:
         engine.dispose()
     assert completed_once(db) == (20, 20)
+    # the worker's answers, as its own database had them
+    assert len(answers(db)) == len(result.responses)
+    assert {a[13] for a in answers(db)} == {r["score"] for r in result.responses}
     from study.record.verify import verify_database
 
     report = verify_database(storage.resolve_url(str(db)))
@@ -320,6 +368,13 @@ def test_a_sweep_cohort_is_the_dry_run_of_its_protocol(real_sweep: Path, tmp_pat
     theirs, m = sample_hash(tmp_path / "dry" / "study.db")
     assert n == m > 10_000
     assert ours == theirs
+    # and the same questionnaire answers, item for item
+    ours_answers, their_answers = (
+        answers(cohort / "study.db"),
+        answers(tmp_path / "dry" / "study.db"),
+    )
+    assert len(ours_answers) > 4
+    assert ours_answers == their_answers
 
 
 def _start(cmd: list[str], log: Path) -> subprocess.Popen[bytes]:
