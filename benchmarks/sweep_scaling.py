@@ -4,7 +4,8 @@ Run: python benchmarks/sweep_scaling.py [--participants 8] [--sets 1] [--repeats
 
 One cohort (protocols/ngsc_2020.toml with ``--participants`` and
 ``--sets``; 1 cell x 1 replicate) three ways, in fresh folders, in this
-order, ``--repeats`` times:
+order, ``--repeats`` times (odd repeats in the reverse order, so that a
+drift of the machine's speed weighs on both sides alike):
 
 1. `study.runtime.sweep.run_sweep` on a `distributed.LocalCluster` of 1 worker;
 2. the same on 2 workers;
@@ -20,13 +21,17 @@ and every database write. It prints, per repeat:
   the cohort, and per participant task in seconds;
 - the workers' peak resident memory (VmHWM of each worker process, the
   largest) and their CPU per control step;
-- whether the sweep's samples equal the dry-run's (they must).
+- whether the sweep's samples equal the dry-run's (they must);
+
+and, with more than one repeat, the medians of the efficiency and of the
+overhead.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -58,42 +63,61 @@ def main() -> None:
     print(
         f"load average before: {os.getloadavg()[0]:.2f}; cohort: {args.participants} x {args.sets}"
     )
+    # the cohort's protocol file, as the sweep writes it, for the dry-run
+    cohort_file = base / "cohort.toml"
+    cohort_file.write_text(plan.cells[0].cohorts[0].protocol.toml_text)
+    effs, overs = [], []
     for rep in range(args.repeats):
-        walls = {}
-        for n in (1, 2):
-            out = base / f"r{rep}-sweep-{n}"
+        # odd repeats run the three parts in the reverse order, so that a drift of the
+        # machine's speed does not always favour the same side
+        order = ["sweep-1", "sweep-2", "dry-run"]
+        if rep % 2:
+            order.reverse()
+        walls: dict[str, float] = {}
+        for part in order:
+            out = base / f"r{rep}-{part}"
             t0 = time.perf_counter()
+            if part == "dry-run":
+                dry = dry_run(
+                    load_protocol(cohort_file),
+                    out,
+                    workers=2,
+                    analyze=False,
+                    echo=lambda _m: None,
+                )
+                walls[part] = time.perf_counter() - t0
+                assert dry.completed == dry.scheduled
+                print(f"dry-run, 2 workers: {walls[part]:.1f} s wall")
+                continue
+            n = int(part[-1])
             result = run_sweep(plan, out, workers=n, echo=lambda _m: None)
-            walls[n] = time.perf_counter() - t0
+            walls[part] = time.perf_counter() - t0
             assert result.complete, result.errors
             _, steps = sample_hash(out / "cells/c00/r00/study.db")
             print(
-                f"sweep, {n} worker(s): {walls[n]:.1f} s wall; workers' CPU"
+                f"sweep, {n} worker(s): {walls[part]:.1f} s wall; workers' CPU"
                 f" {result.worker_cpu_s:.1f} s, {result.worker_cpu_s / steps * 1e6:.0f} us per step"
                 f" ({steps} steps); peak worker memory {result.worker_peak_rss_mib:.0f} MiB"
             )
-        cohort = base / f"r{rep}-sweep-2" / "cells/c00/r00"
-        t0 = time.perf_counter()
-        dry = dry_run(
-            load_protocol(cohort / "protocol.toml"),
-            base / f"r{rep}-dry",
-            workers=2,
-            analyze=False,
-            echo=lambda _m: None,
-        )
-        wall_dry = time.perf_counter() - t0
-        assert dry.completed == dry.scheduled
-        same = sample_hash(cohort / "study.db") == sample_hash(base / f"r{rep}-dry" / "study.db")
-        eff = walls[1] / (2 * walls[2])
-        over = walls[2] / wall_dry - 1
-        per_task = (walls[2] - wall_dry) / args.participants
-        print(f"dry-run, 2 workers: {wall_dry:.1f} s wall")
+        sweep_db = base / f"r{rep}-sweep-2" / "cells/c00/r00/study.db"
+        same = sample_hash(sweep_db) == sample_hash(base / f"r{rep}-dry-run" / "study.db")
+        eff = walls["sweep-1"] / (2 * walls["sweep-2"])
+        over = walls["sweep-2"] / walls["dry-run"] - 1
+        per_task = (walls["sweep-2"] - walls["dry-run"]) / args.participants
+        effs.append(eff)
+        overs.append(over)
         print(
-            f"parallel efficiency {eff:.3f}; Dask overhead {over * 100:+.1f} %"
-            f" ({per_task:+.2f} s per participant task); same samples as the dry-run: {same}"
+            f"repeat {rep + 1} ({', '.join(order)}): parallel efficiency {eff:.3f};"
+            f" Dask overhead {over * 100:+.1f} % ({per_task:+.2f} s per participant task);"
+            f" same samples as the dry-run: {same}"
         )
         if not same:
             sys.exit(1)
+    if args.repeats > 1:
+        print(
+            f"median of {args.repeats} repeats: parallel efficiency"
+            f" {statistics.median(effs):.3f}; Dask overhead {statistics.median(overs) * 100:+.1f} %"
+        )
 
 
 if __name__ == "__main__":
