@@ -708,7 +708,7 @@ def cohort_state(engine: Engine, pf: ProtocolFile | None = None) -> dict[str, in
         codes = session.scalars(select(Participant.code).order_by(Participant.code)).all()
     left = {code: int(n) for code, n in rows}
     state = {code: left.get(code, 0) for code in codes}
-    if pf is not None and pf.protocol.questionnaires is not None:
+    if pf is not None:  # `due` is empty for a protocol without questionnaires
         for code in codes:
             state[code] += len(questionnaires.due(engine, pf, code))
     return state
@@ -865,7 +865,8 @@ def run_sweep(
         out.mkdir(parents=True, exist_ok=True)
         (out / "sweep.toml").write_text(plan.sweep_text)
         engines: dict[str, Engine] = {}
-        protocols = {cohort.rel_dir: cohort.protocol for _cell, cohort in plan.cohorts}
+        #: per cohort, `cohort_state` as last read (after each of its participants is stored)
+        states: dict[str, dict[str, int]] = {}
         pending: list[tuple[CohortPlan, str]] = []
         try:
             for _cell, cohort in plan.cohorts:
@@ -889,17 +890,17 @@ def run_sweep(
                     )
                 engine = storage.open_engine(str(db))
                 engines[cohort.rel_dir] = engine
-                left = cohort_state(engine, cohort.protocol)
+                left = states[cohort.rel_dir] = cohort_state(engine, cohort.protocol)
                 dryrun.write_traits(folder / "participants.json", cohort.protocol, list(left))
                 pending += [(cohort, code) for code, n in left.items() if n > 0]
-            _write_json(out / "manifest.json", plan.manifest(_complete(engines, protocols)))
+            _write_json(out / "manifest.json", plan.manifest(_complete(states)))
             total = len(pending)
             result.tasks = total
             echo(
                 f"sweep {plan.name}: {len(plan.cells)} cells x {plan.replicates} replicates,"
                 f" {total} participant tasks to run"
                 + (
-                    f" (resumed; {_n_done(engines, protocols)} participants already complete)"
+                    f" (resumed; {_n_done(states)} participants already complete)"
                     if resumed
                     else ""
                 )
@@ -943,18 +944,18 @@ def run_sweep(
                     done += 1
                     if progress is not None:
                         progress(done, total)
-                    if _cohort_done(engines[cohort.rel_dir], cohort.protocol):
-                        _write_json(
-                            out / "manifest.json", plan.manifest(_complete(engines, protocols))
-                        )
+                    states[cohort.rel_dir] = cohort_state(engines[cohort.rel_dir], cohort.protocol)
+                    if _done(states[cohort.rel_dir]):
+                        _write_json(out / "manifest.json", plan.manifest(_complete(states)))
             except BaseException:
                 client.cancel(list(futures))
                 raise
             result.worker_peak_rss_mib = peak
         finally:
-            with contextlib.suppress(Exception):
-                _write_json(out / "manifest.json", plan.manifest(_complete(engines, protocols)))
+            protocols = {cohort.rel_dir: cohort.protocol for _cell, cohort in plan.cohorts}
             states = {rel: cohort_state(e, protocols[rel]) for rel, e in engines.items()}
+            with contextlib.suppress(Exception):
+                _write_json(out / "manifest.json", plan.manifest(_complete(states)))
             for engine in engines.values():
                 engine.dispose()
     for cell, cohort in plan.cohorts:
@@ -974,22 +975,17 @@ def run_sweep(
     return result
 
 
-def _cohort_done(engine: Engine, pf: ProtocolFile) -> bool:
-    left = cohort_state(engine, pf)
+def _done(left: Mapping[str, int]) -> bool:
+    """Whether a cohort's `cohort_state` says every participant is done."""
     return bool(left) and all(n == 0 for n in left.values())
 
 
-def _complete(
-    engines: Mapping[str, Engine], protocols: Mapping[str, ProtocolFile]
-) -> dict[str, bool]:
-    return {rel: _cohort_done(e, protocols[rel]) for rel, e in engines.items()}
+def _complete(states: Mapping[str, Mapping[str, int]]) -> dict[str, bool]:
+    return {rel: _done(left) for rel, left in states.items()}
 
 
-def _n_done(engines: Mapping[str, Engine], protocols: Mapping[str, ProtocolFile]) -> int:
-    return sum(
-        sum(1 for n in cohort_state(e, protocols[rel]).values() if n == 0)
-        for rel, e in engines.items()
-    )
+def _n_done(states: Mapping[str, Mapping[str, int]]) -> int:
+    return sum(sum(1 for n in left.values() if n == 0) for left in states.values())
 
 
 def summary_lines(result: SweepResult) -> list[str]:
