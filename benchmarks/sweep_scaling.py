@@ -25,6 +25,11 @@ and every database write. It prints, per repeat:
 
 and, with more than one repeat, the medians of the efficiency and of the
 overhead.
+
+``--client-writes`` adds a fourth part: the sweep on 2 workers with
+``worker_writes=False``, where every participant's results return to the
+sweep's process, which writes them (the path of workers on another
+machine), and its overhead against the same dry-run.
 """
 
 from __future__ import annotations
@@ -45,6 +50,11 @@ def main() -> None:
     parser.add_argument("--participants", type=int, default=8)
     parser.add_argument("--sets", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument(
+        "--client-writes",
+        action="store_true",
+        help="also run the sweep on 2 workers whose results the client writes",
+    )
     args = parser.parse_args()
 
     from study.config.protocol import load_protocol
@@ -66,11 +76,11 @@ def main() -> None:
     # the cohort's protocol file, as the sweep writes it, for the dry-run
     cohort_file = base / "cohort.toml"
     cohort_file.write_text(plan.cells[0].cohorts[0].protocol.toml_text)
-    effs, overs = [], []
+    effs, overs, client_overs = [], [], []
     for rep in range(args.repeats):
         # odd repeats run the three parts in the reverse order, so that a drift of the
         # machine's speed does not always favour the same side
-        order = ["sweep-1", "sweep-2", "dry-run"]
+        order = ["sweep-1", "sweep-2", "dry-run"] + (["sweep-2c"] if args.client_writes else [])
         if rep % 2:
             order.reverse()
         walls: dict[str, float] = {}
@@ -89,13 +99,16 @@ def main() -> None:
                 assert dry.completed == dry.scheduled
                 print(f"dry-run, 2 workers: {walls[part]:.1f} s wall")
                 continue
-            n = int(part[-1])
-            result = run_sweep(plan, out, workers=n, echo=lambda _m: None)
+            n = int(part.removeprefix("sweep-")[0])
+            client = part.endswith("c")
+            result = run_sweep(plan, out, workers=n, echo=lambda _m: None, worker_writes=not client)
             walls[part] = time.perf_counter() - t0
             assert result.complete, result.errors
+            assert (result.written_by_workers == 0) == client
             _, steps = sample_hash(out / "cells/c00/r00/study.db")
             print(
-                f"sweep, {n} worker(s): {walls[part]:.1f} s wall; workers' CPU"
+                f"sweep, {n} worker(s){', the client writes' if client else ''}:"
+                f" {walls[part]:.1f} s wall; workers' CPU"
                 f" {result.worker_cpu_s:.1f} s, {result.worker_cpu_s / steps * 1e6:.0f} us per step"
                 f" ({steps} steps); peak worker memory {result.worker_peak_rss_mib:.0f} MiB"
             )
@@ -111,12 +124,28 @@ def main() -> None:
             f" Dask overhead {over * 100:+.1f} % ({per_task:+.2f} s per participant task);"
             f" same samples as the dry-run: {same}"
         )
+        if args.client_writes:
+            client_over = walls["sweep-2c"] / walls["dry-run"] - 1
+            client_overs.append(client_over)
+            same_c = sample_hash(base / f"r{rep}-sweep-2c" / "cells/c00/r00/study.db") == (
+                sample_hash(base / f"r{rep}-dry-run" / "study.db")
+            )
+            print(
+                f"  the client writing: Dask overhead {client_over * 100:+.1f} %;"
+                f" same samples as the dry-run: {same_c}"
+            )
+            same = same and same_c
         if not same:
             sys.exit(1)
     if args.repeats > 1:
         print(
             f"median of {args.repeats} repeats: parallel efficiency"
             f" {statistics.median(effs):.3f}; Dask overhead {statistics.median(overs) * 100:+.1f} %"
+            + (
+                f"; the client writing {statistics.median(client_overs) * 100:+.1f} %"
+                if client_overs
+                else ""
+            )
         )
 
 

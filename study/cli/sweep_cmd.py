@@ -65,9 +65,10 @@ def sweep(
     Each cell of the grid, with each replicate seed, is one cohort: a whole
     dry-run of the cell's protocol (cells/<cell>/<replicate>/protocol.toml,
     the same samples and questionnaire answers as `study dry-run --protocol`
-    of that file). Each participant is one task; the workers return its
-    trials and answers, and this process stores them. Run the same command
-    again to resume.
+    of that file). Each participant is one task. Workers on this machine
+    write its trials and answers into the cohort's study.db as they
+    complete, as a dry-run's workers do; workers elsewhere return them, and
+    this process stores them. Run the same command again to resume.
 
     Example: study sweep sweep.toml --out sweeps/ng-floor --workers 2
     """

@@ -42,15 +42,27 @@ participant and schedule index, and so are the answers).
 
 Work and storage
 ----------------
-Each participant of each cohort is one Dask task (`simulate_participant`).
-The task runs the participant's whole schedule with the dry-run's own
-runner and session, into a temporary database on the worker's own disk,
-and returns the attempts (rows, samples, events) and the questionnaire
-answers; the sweep's process (the Dask client) writes them into the
-cohort's database (`store_participant`, `store_responses`). Workers never
-need the client's disk, and the client is the only writer of the cohort
-databases. A participant is done when every trial is completed and no
-questionnaire is due (`cohort_state`).
+Each participant of each cohort is one Dask task (`simulate_participant`),
+which runs the participant's whole schedule with the dry-run's own runner
+and session. Where the task's results go depends on where the worker runs:
+
+- **A worker on this machine** (a `LocalCluster`, or workers of an
+  existing cluster started here) writes each trial and answer into the
+  cohort's database itself, as it completes, exactly as a dry-run's worker
+  does: each trial is written once, and a stopped sweep keeps every trial
+  completed so far. The worker knows it is here by the host name, the
+  kernel's boot id and a random token the sweep writes into ``DIR``
+  (`LocalWrite`). Before each attempt it checks that the sweep's process
+  is still alive, so a worker orphaned by a killed sweep starts no new
+  trial.
+- **A worker elsewhere** never needs this disk: it runs the participant
+  into a temporary database on its own disk and returns the attempts
+  (rows, samples, events) and the questionnaire answers; the sweep's
+  process writes them into the cohort's database (`store_participant`,
+  `store_responses`).
+
+A participant is done when every trial is completed and no questionnaire
+is due (`cohort_state`).
 
 - **Resume.** Run the same command again with the same ``--out``: the
   manifest and the sweep file must match; participants who are done get
@@ -60,10 +72,14 @@ questionnaire is due (`cohort_state`).
   its answers runs that participant again and stores only the answers.
 - **A lost worker.** Dask runs its tasks again on another worker
   (``distributed.scheduler.allowed-failures`` times; then the participant
-  is reported as failed and the others go on). A result is stored only
-  when it reaches the client, once, so nothing is stored twice.
+  is reported as failed and the others go on). A returned result is
+  stored only when it reaches the client, once. A worker on this machine
+  that died mid-trial left that attempt running; the task run again
+  stores it as aborted ("process died", as `study run` does) and runs the
+  trial again, so no trial is completed twice.
 - **Ctrl-C** cancels the tasks and closes the cluster; what was stored
-  stays, and the next run resumes it.
+  stays (an attempt a closing worker had in progress is stored as aborted
+  when the sweep resumes), and the next run resumes it.
 
 ``DIR/manifest.json`` describes the sweep (format 1: name, base protocol
 and hash, grid, fixed, replicates, and per cell its settings and cohorts
@@ -85,6 +101,7 @@ import itertools
 import json
 import logging
 import os
+import secrets
 import socket
 import tempfile
 import time
@@ -426,6 +443,10 @@ class ParticipantResult:
     #: its simulated questionnaire answers in the order they were given: each the
     #: ``responses`` columns `RESPONSE_COLUMNS` and ``items``, its (item, value, method) rows
     responses: list[dict[str, Any]] = field(default_factory=list)
+    #: trials this task completed and wrote into the cohort's database itself (`LocalWrite`;
+    #: ``attempts`` and ``responses`` are empty then; an earlier try on a lost worker may have
+    #: written others), None when it returned them instead
+    written: int | None = None
 
 
 #: the ``responses`` columns a worker's answer carries to the client (its trial is found by
@@ -447,18 +468,155 @@ RESPONSE_COLUMNS = (
 )
 
 
+#: the file in a sweep's folder that tells a worker it sees this folder (`LocalWrite`)
+TOKEN_FILE = ".workers-token"
+
+
+def _boot_id() -> str | None:
+    """This kernel's boot id (Linux), None elsewhere: two processes with the same one run on
+    the same machine, whatever their host names."""
+    with contextlib.suppress(OSError):
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip() or None
+    return None
+
+
+def _start_time(pid: int) -> str | None:
+    """When process ``pid`` started, in clock ticks since boot (Linux's /proc/PID/stat field
+    22), None where /proc does not say: with the pid, it names one process (a pid is reused)."""
+    with contextlib.suppress(OSError, IndexError):
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+    return None
+
+
+@dataclass(frozen=True)
+class LocalWrite:
+    """Where a worker on the sweep's machine writes a participant's trials itself.
+
+    The sweep's process makes one per cohort (`local_write`); a worker
+    uses it only if it runs on that machine (the same host name and boot
+    id) and reads the sweep's random token from ``token_path`` (it sees
+    the same folder). Elsewhere the task returns its results instead.
+    """
+
+    db: str
+    rescue_dir: str
+    host: str
+    boot_id: str | None
+    token_path: str
+    token: str
+    #: the sweep's process: while it lives, the worker starts the participant's next attempt
+    client_pid: int
+    client_start: str | None
+
+    def here(self) -> bool:
+        """Whether this process runs on the sweep's machine and sees its folder."""
+        if socket.gethostname() != self.host or _boot_id() != self.boot_id:
+            return False
+        try:
+            return Path(self.token_path).read_text().strip() == self.token
+        except OSError:
+            return False
+
+    def client_alive(self) -> bool:
+        """Whether the sweep's process that made this still runs."""
+        if not storage.pid_alive(self.client_pid):
+            return False
+        return self.client_start is None or _start_time(self.client_pid) == self.client_start
+
+
+def write_token(out: Path) -> str:
+    """A new random token in ``out`` (`TOKEN_FILE`): workers that read it see this folder."""
+    token = secrets.token_hex(16)
+    _write_text(out / TOKEN_FILE, token + "\n")
+    return token
+
+
+def local_write(out: Path, rel_dir: str, token: str) -> LocalWrite:
+    """The `LocalWrite` of the cohort in ``out / rel_dir``, for this process's workers."""
+    folder = (out / rel_dir).resolve()
+    return LocalWrite(
+        db=str(folder / "study.db"),
+        rescue_dir=str(folder / "unsaved_trials"),
+        host=socket.gethostname(),
+        boot_id=_boot_id(),
+        token_path=str((out / TOKEN_FILE).resolve()),
+        token=token,
+        client_pid=os.getpid(),
+        client_start=_start_time(os.getpid()),
+    )
+
+
+@dataclass
+class _WhileClientLives:
+    """A trial runner that starts no attempt once the sweep's process is gone (`LocalWrite`):
+    the check comes before the attempt is marked running, so none is left half-done."""
+
+    runner: Any
+    local: LocalWrite
+    name: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.name = self.runner.name
+
+    def open(self) -> None:
+        self.runner.open()
+
+    def station(self) -> Any:
+        if not self.local.client_alive():
+            raise SweepError(
+                f"the sweep's process (pid {self.local.client_pid}) is gone; the worker starts"
+                " no new trial (run the sweep again to resume)"
+            )
+        return self.runner.station()
+
+    def run(self, spec: Any, recorder: Any) -> Any:
+        return self.runner.run(spec, recorder)
+
+    def close(self) -> None:
+        self.runner.close()
+
+
+def completed_trials(engine: Engine, code: str | None = None) -> dict[str, int]:
+    """Per participant code (or only ``code``), how many of its trials are completed."""
+    from sqlalchemy import func
+
+    query = (
+        select(Participant.code, func.count(Trial.id))
+        .join(Participant, Participant.id == Trial.participant_id)
+        .where(Trial.status == "completed")
+        .group_by(Participant.code)
+    )
+    if code is not None:
+        query = query.where(Participant.code == code)
+    with engine.connect() as conn:
+        return {str(c): int(n) for c, n in conn.execute(query).all()}
+
+
+def _completed(db: str, code: str) -> int:
+    """How many of participant ``code``'s trials are completed in ``db``."""
+    engine = storage.open_engine(db)
+    try:
+        return completed_trials(engine, code).get(code, 0)
+    finally:
+        engine.dispose()
+
+
 def simulate_participant(
     protocol_text: str,
     source_path: str,
     code: str,
     runner_factory: Callable[[ProtocolFile, str], Any] | None = None,
+    local: LocalWrite | None = None,
 ) -> ParticipantResult:
-    """Run simulated participant ``code``'s whole schedule; its attempts (a Dask task).
+    """Run simulated participant ``code``'s whole schedule (a Dask task).
 
     The same runner and session as ``study dry-run`` (`study.runtime.dryrun`),
-    into a temporary database on this process's disk, read back and
-    returned; single-threaded BLAS (the matrices are small, and threads
-    would compete with the other workers for the cores).
+    with single-threaded BLAS (the matrices are small, and threads would
+    compete with the other workers for the cores). On the sweep's machine
+    (``local`` given and `LocalWrite.here`), into the cohort's database,
+    as a dry-run's worker does; the result says how many trials it wrote.
+    Elsewhere, into a temporary database on this process's disk, whose
+    attempts and answers are read back and returned.
     """
     from threadpoolctl import threadpool_limits
 
@@ -468,6 +626,27 @@ def simulate_participant(
     cpu0, wall0 = time.process_time(), time.perf_counter()
     pf = parse_protocol_text(protocol_text, source_path)
     factory = runner_factory or dryrun.make_simulated_runner
+    if local is not None and local.here():
+        before = _completed(local.db, code)
+
+        def guarded(pf: ProtocolFile, code: str) -> Any:
+            return _WhileClientLives(factory(pf, code), local)
+
+        with threadpool_limits(1):
+            error = dryrun.run_participant_to_end(
+                local.db, code, pf, Path(local.rescue_dir), guarded
+            )
+        return ParticipantResult(
+            code,
+            [],
+            error,
+            cpu_s=time.process_time() - cpu0,
+            wall_s=time.perf_counter() - wall0,
+            peak_rss_mib=peak_rss_mib(),
+            host=socket.gethostname(),
+            pid=os.getpid(),
+            written=_completed(local.db, code) - before,
+        )
     with tempfile.TemporaryDirectory(prefix="study-sweep-", dir=_scratch_dir()) as tmp:
         db = str(Path(tmp) / "study.db")
         init_study(db, pf, allow_unbalanced=True, simulated=True)
@@ -741,6 +920,8 @@ class SweepResult:
     worker_cpu_s: float = 0.0
     worker_peak_rss_mib: float | None = None
     trials_stored: int = 0
+    #: of ``trials_stored``, those the workers wrote themselves (`LocalWrite`)
+    written_by_workers: int = 0
     resumed: bool = False
 
     @property
@@ -748,11 +929,16 @@ class SweepResult:
         return all(c.complete for c in self.cohorts)
 
 
+def _write_text(path: Path, text: str) -> None:
+    """Write ``text`` atomically (a reader never sees half of it)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def _write_json(path: Path, data: Any) -> None:
     """Write ``data`` as JSON atomically (a reader never sees half a manifest)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
-    os.replace(tmp, path)
+    _write_text(path, json.dumps(data, indent=2, default=str) + "\n")
 
 
 def _check_folder(plan: SweepPlan, out: Path) -> bool:
@@ -836,6 +1022,7 @@ def run_sweep(
     runner_factory: Callable[[ProtocolFile, str], Any] | None = None,
     on_stored: Callable[[str, str], None] | None = None,
     client: Any | None = None,
+    worker_writes: bool = True,
 ) -> SweepResult:
     """Run every cohort of ``plan`` into ``out_dir`` on Dask (module docstring).
 
@@ -847,6 +1034,9 @@ def run_sweep(
     (`study.runtime.dryrun.RunnerFactory`; default the simulated participant
     in PyBullet); it is pickled to the workers. ``client``: a connected
     `distributed.Client` to use instead (`dask_client` makes one).
+    ``worker_writes``: workers on this machine write into the cohort
+    databases themselves (`LocalWrite`); False: every worker returns its
+    results and this process writes them (as for a remote worker).
     """
     from distributed import as_completed
 
@@ -864,10 +1054,13 @@ def run_sweep(
     ) as client:
         out.mkdir(parents=True, exist_ok=True)
         (out / "sweep.toml").write_text(plan.sweep_text)
+        token = write_token(out) if worker_writes else None
         engines: dict[str, Engine] = {}
         #: per cohort, `cohort_state` as last read (after each of its participants is stored)
         states: dict[str, dict[str, int]] = {}
         pending: list[tuple[CohortPlan, str]] = []
+        #: per cohort, each participant's completed trials before this run
+        completed_at_start: dict[str, dict[str, int]] = {}
         try:
             for _cell, cohort in plan.cohorts:
                 folder = out / cohort.rel_dir
@@ -891,6 +1084,7 @@ def run_sweep(
                 engine = storage.open_engine(str(db))
                 engines[cohort.rel_dir] = engine
                 left = states[cohort.rel_dir] = cohort_state(engine, cohort.protocol)
+                completed_at_start[cohort.rel_dir] = completed_trials(engine)
                 dryrun.write_traits(folder / "participants.json", cohort.protocol, list(left))
                 pending += [(cohort, code) for code, n in left.items() if n > 0]
             _write_json(out / "manifest.json", plan.manifest(_complete(states)))
@@ -915,6 +1109,7 @@ def run_sweep(
                     cohort.protocol.source_path,
                     code,
                     runner_factory,
+                    None if token is None else local_write(out, cohort.rel_dir, token),
                     key=f"sweep-{plan.base.short_hash}-{cohort.rel_dir}-{code}-{cohort.protocol.short_hash}",
                     pure=False,
                 )
@@ -931,7 +1126,14 @@ def run_sweep(
                         result.errors[name] = " ".join(f"{type(e).__name__}: {e}".split())
                         echo(f"WARNING: {name}: {result.errors[name]}")
                     else:
-                        result.trials_stored += store_participant(engines[cohort.rel_dir], res)
+                        engine = engines[cohort.rel_dir]
+                        if res.written is None:
+                            result.trials_stored += store_participant(engine, res)
+                        else:  # a worker here wrote them, perhaps in more than one try
+                            now = completed_trials(engine, code).get(code, 0)
+                            new = now - completed_at_start[cohort.rel_dir].get(code, 0)
+                            result.trials_stored += new
+                            result.written_by_workers += new
                         result.worker_cpu_s += res.cpu_s
                         if res.peak_rss_mib is not None:
                             peak = max(peak or 0.0, res.peak_rss_mib)
@@ -994,7 +1196,13 @@ def summary_lines(result: SweepResult) -> list[str]:
     complete = sum(c.complete for c in result.cohorts)
     lines = [
         f"{complete} of {n} cohorts complete; {result.trials_stored} trials stored now"
-        f" in {result.wall_time_s:.0f} s ({result.tasks} participant tasks)",
+        f" in {result.wall_time_s:.0f} s ({result.tasks} participant tasks"
+        + (
+            f"; {result.written_by_workers} trials written by the workers on this machine"
+            if result.written_by_workers
+            else ""
+        )
+        + ")",
     ]
     for c in result.cohorts:
         if not c.complete:

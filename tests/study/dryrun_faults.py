@@ -74,6 +74,11 @@ def slow(_pf: ProtocolFile, _code: str) -> ScriptedRunner:
     return _Slow(speed_fraction=1.0)
 
 
+def brisk(_pf: ProtocolFile, _code: str) -> ScriptedRunner:
+    """Synthetic trials of a fraction of a second each: a participant takes seconds."""
+    return _Slow(speed_fraction=1.0, step_s=0.001)
+
+
 @dataclass
 class _BreaksAfter(ScriptedRunner):
     trials: int = 5

@@ -80,6 +80,27 @@ def sample_hash(db: Path) -> tuple[str, int]:
     return sample_digest(db)
 
 
+def completed_samples(db: Path) -> tuple[str, int]:
+    """Like `sample_hash`, without the attempt numbers: the completed trials' samples by
+    participant and schedule index (a trial run again after its worker died is attempt 2)."""
+    import hashlib
+
+    from study.record.schema import SAMPLE_COLUMN_NAMES
+
+    columns = [c for c in SAMPLE_COLUMN_NAMES if c not in ("trial_id", "loop_period_s")]
+    h, n = hashlib.sha256(), 0
+    with sqlite3.connect(db) as conn:
+        for row in conn.execute(
+            f"SELECT p.code, t.schedule_index, {', '.join('s.' + c for c in columns)}"
+            " FROM samples s JOIN trials t ON t.id = s.trial_id"
+            " JOIN participants p ON p.id = t.participant_id WHERE t.status = 'completed'"
+            " ORDER BY p.code, t.schedule_index, s.step"
+        ):
+            h.update(repr(tuple(row)).encode())
+            n += 1
+    return h.hexdigest(), n
+
+
 def answers(db: Path) -> list[tuple[object, ...]]:
     """Every questionnaire answer in ``db`` with its items, by participant and occasion,
     its trial named by schedule index (ids differ between databases)."""
@@ -235,7 +256,10 @@ def test_another_sweep_in_the_folder_is_refused(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- on a local cluster
 
 
-def test_scripted_sweep_stores_every_trial_once_and_resumes(tmp_path: Path) -> None:
+@pytest.mark.parametrize("worker_writes", [True, False], ids=["workers-write", "client-writes"])
+def test_scripted_sweep_stores_every_trial_once_and_resumes(
+    tmp_path: Path, worker_writes: bool
+) -> None:
     plan = sw.load_sweep(write(tmp_path))
     out = tmp_path / "out"
     stored: list[tuple[str, str]] = []
@@ -247,15 +271,29 @@ def test_scripted_sweep_stores_every_trial_once_and_resumes(tmp_path: Path) -> N
 
     with pytest.raises(KeyboardInterrupt):
         sw.run_sweep(
-            plan, out, workers=2, runner_factory=dryrun_faults.scripted, on_stored=stop_after_three
+            plan,
+            out,
+            workers=2,
+            runner_factory=dryrun_faults.scripted,
+            on_stored=stop_after_three,
+            worker_writes=worker_writes,
         )
     manifest = json.loads((out / "manifest.json").read_text())
     assert [c["id"] for c in manifest["cells"]] == ["c00", "c01"]
     assert not all(co["complete"] for c in manifest["cells"] for co in c["cohorts"])
     first = {rel for rel, _ in stored}
-    result = sw.run_sweep(plan, out, workers=2, runner_factory=dryrun_faults.scripted)
+    result = sw.run_sweep(
+        plan, out, workers=2, runner_factory=dryrun_faults.scripted, worker_writes=worker_writes
+    )
     assert result.resumed and result.complete and not result.errors
-    assert result.tasks == 16 - 3  # the three stored participants got no task
+    if worker_writes:
+        # the three stored participants got no task, nor did those whose worker had written
+        # every trial (at most one per worker) before its result reached the sweep's process
+        assert 16 - 3 - 2 <= result.tasks <= 16 - 3
+        assert result.written_by_workers == result.trials_stored > 0
+    else:
+        assert result.tasks == 16 - 3  # the three stored participants got no task
+        assert result.written_by_workers == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert all(co["complete"] for c in manifest["cells"] for co in c["cohorts"])
     for _cell, cohort in plan.cohorts:
@@ -314,6 +352,116 @@ def test_a_result_delivered_twice_is_stored_once(tmp_path: Path) -> None:
 
     report = verify_database(storage.resolve_url(str(db)))
     assert report.ok, report
+
+
+def _cohort_db(tmp_path: Path) -> tuple[sw.SweepPlan, sw.CohortPlan, Path, Path]:
+    """A sweep's first cohort with its database made, as `run_sweep` makes it."""
+    from study.runtime.session import init_study
+
+    plan = sw.load_sweep(write(tmp_path))
+    cohort = plan.cells[0].cohorts[0]
+    out = tmp_path / "out"
+    db = out / cohort.rel_dir / "study.db"
+    db.parent.mkdir(parents=True)
+    init_study(str(db), cohort.protocol, allow_unbalanced=True, simulated=True)
+    return plan, cohort, out, db
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_a_worker_on_this_machine_writes_into_the_cohort_itself(tmp_path: Path) -> None:
+    from study.record import database as storage
+
+    _plan, cohort, out, db = _cohort_db(tmp_path)
+    pf = cohort.protocol
+    local = sw.local_write(out, cohort.rel_dir, sw.write_token(out))
+    assert local.here() and local.client_alive()
+    result = sw.simulate_participant(
+        pf.toml_text, pf.source_path, "S02", dryrun_faults.scripted, local
+    )
+    assert result.error is None and result.written == 20
+    assert result.attempts == [] and result.responses == []  # nothing to carry back
+    assert completed_once(db) == (20, 20)
+    engine = storage.open_engine(str(db))
+    try:
+        assert sw.cohort_state(engine, pf)["S02"] == 0  # its answers are stored too
+        assert sw.cohort_state(engine, pf)["S01"] > 0
+    finally:
+        engine.dispose()
+    assert answers(db)
+    # run again: nothing left to run, nothing written twice
+    again = sw.simulate_participant(
+        pf.toml_text, pf.source_path, "S02", dryrun_faults.scripted, local
+    )
+    assert again.error is None and again.written == 0
+    assert completed_once(db) == (20, 20)
+
+
+def test_a_worker_that_does_not_see_the_folder_returns_its_results(tmp_path: Path) -> None:
+    _plan, cohort, out, db = _cohort_db(tmp_path)
+    pf = cohort.protocol
+    local = sw.local_write(out, cohort.rel_dir, sw.write_token(out))
+    for elsewhere in (
+        dataclasses.replace(local, token="another sweep's token"),
+        dataclasses.replace(local, host=local.host + "-elsewhere"),
+        dataclasses.replace(local, token_path=str(tmp_path / "not-here" / sw.TOKEN_FILE)),
+    ):
+        assert not elsewhere.here()
+        result = sw.simulate_participant(
+            pf.toml_text, pf.source_path, "S03", dryrun_faults.scripted, elsewhere
+        )
+        assert result.written is None and len(result.attempts) == 20 and result.responses
+        assert completed_once(db) == (0, 0)  # the cohort's database is untouched
+
+
+def test_a_worker_starts_no_trial_once_the_sweep_process_is_gone(tmp_path: Path) -> None:
+    _plan, cohort, out, db = _cohort_db(tmp_path)
+    pf = cohort.protocol
+    local = sw.local_write(out, cohort.rel_dir, sw.write_token(out))
+    orphaned = dataclasses.replace(local, client_pid=_dead_pid())
+    assert orphaned.here() and not orphaned.client_alive()
+    # a live pid that is another process than the one that made it (the pid reused)
+    reused = dataclasses.replace(local, client_start="1")
+    assert not reused.client_alive()
+    result = sw.simulate_participant(
+        pf.toml_text, pf.source_path, "S03", dryrun_faults.scripted, orphaned
+    )
+    assert result.written == 0 and result.error is not None and "is gone" in result.error
+    with sqlite3.connect(db) as conn:
+        states = conn.execute("SELECT DISTINCT status FROM trials").fetchall()
+    assert states == [("planned",)]  # no attempt marked running, none completed
+
+
+def test_a_worker_killed_mid_trial_while_writing_itself(tmp_path: Path) -> None:
+    """S02's worker process dies by SIGKILL in trial 5 (`dryrun_faults.dies_once`): Dask runs
+    the task again on the restarted worker, which stores the attempt left running as aborted
+    ("process died") and runs the trial again."""
+    from study.record.verify import verify_database
+
+    text = (
+        SWEEP.replace("replicates = 2", "replicates = 1")
+        .replace('"controllers.fisher.eigen_floor_per_m" = [0.5, 1.0]', '"design.sets" = [1]')
+        .replace('"design.sets" = 1\n', "")
+    )
+    plan = sw.load_sweep(write(tmp_path, text))
+    out = tmp_path / "out"
+    result = sw.run_sweep(plan, out, workers=2, runner_factory=dryrun_faults.dies_once)
+    assert result.complete and not result.errors, result.errors
+    assert result.written_by_workers == result.trials_stored == 80
+    db = out / plan.cells[0].cohorts[0].rel_dir / "study.db"
+    assert completed_once(db) == (80, 80)
+    with sqlite3.connect(db) as conn:
+        aborted = conn.execute(
+            "SELECT p.code, t.schedule_index, t.reason FROM trials t"
+            " JOIN participants p ON p.id = t.participant_id WHERE t.status = 'aborted'"
+        ).fetchall()
+    assert [(c, i) for c, i, _r in aborted] == [("S02", dryrun_faults.DIES_AT[0])]
+    assert "process died" in aborted[0][2]
+    assert verify_database(str(db)).ok
 
 
 # --------------------------------------------------------------------------- real trials
@@ -399,7 +547,10 @@ def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
 
 
 @pytest.mark.slow
-def test_real_scheduler_two_workers_one_killed(tmp_path: Path, real_sweep: Path) -> None:
+@pytest.mark.parametrize("worker_writes", [True, False], ids=["workers-write", "client-writes"])
+def test_real_scheduler_two_workers_one_killed(
+    tmp_path: Path, real_sweep: Path, worker_writes: bool
+) -> None:
     dask = Path(sys.executable).parent / "dask"
     info = tmp_path / "scheduler.json"
     procs = [
@@ -441,15 +592,28 @@ def test_real_scheduler_two_workers_one_killed(tmp_path: Path, real_sweep: Path)
                 killed.append(victim.pid)
 
         out = tmp_path / "out"
-        result = sw.run_sweep(plan, out, scheduler=address, on_stored=kill_one, echo=print)
+        result = sw.run_sweep(
+            plan,
+            out,
+            scheduler=address,
+            on_stored=kill_one,
+            echo=print,
+            worker_writes=worker_writes,
+        )
         assert killed and procs[1].wait(timeout=10) == -signal.SIGKILL
         assert result.complete and not result.errors, result.errors
+        # workers started here, on 127.0.0.1, see this folder: they write themselves
+        assert result.written_by_workers == (result.trials_stored if worker_writes else 0)
         for _cell, cohort in plan.cohorts:
             db = out / cohort.rel_dir / "study.db"
             n, distinct = completed_once(db)
             assert n == distinct == 80
-            # the same samples as the local cluster's sweep
-            assert sample_hash(db) == sample_hash(real_sweep / cohort.rel_dir / "study.db")
+            # the same samples as the local cluster's sweep (where a worker here died
+            # mid-trial, that trial was run again as attempt 2, with the same samples)
+            theirs = real_sweep / cohort.rel_dir / "study.db"
+            assert completed_samples(db) == completed_samples(theirs)
+            if not worker_writes:  # a returned result is the whole participant, run again
+                assert sample_hash(db) == sample_hash(theirs)
     finally:
         _stop(procs)
 
@@ -481,7 +645,9 @@ def test_a_sweep_killed_mid_write_resumes_with_every_trial_once(tmp_path: Path) 
     assert list(left.values()) == [[(proc.pid,)]]
     (hit,) = left
     plan = sw.load_sweep(sweep_file)
-    result = sw.run_sweep(plan, out, workers=2, runner_factory=dryrun_faults.scripted)
+    result = sw.run_sweep(
+        plan, out, workers=2, runner_factory=dryrun_faults.scripted, worker_writes=False
+    )
     assert result.resumed and result.complete and not result.errors
     for db in dbs:
         n, distinct = completed_once(db)
@@ -499,4 +665,44 @@ def test_a_sweep_killed_mid_write_resumes_with_every_trial_once(tmp_path: Path) 
     from study.record.verify import verify_database
 
     for db in dbs:
+        assert verify_database(str(db)).ok
+
+
+def test_a_sweep_killed_while_its_workers_write_resumes_with_every_trial_once(
+    tmp_path: Path,
+) -> None:
+    """SIGKILL of the sweep's process while the workers on this machine are mid-trial
+    (`sweep_killed.py ... workers`): the resumed sweep completes every trial once."""
+    from study.record.verify import verify_database
+
+    sweep_file = write(tmp_path)
+    out = tmp_path / "out"
+    script = Path(__file__).with_name("sweep_killed.py")
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(sweep_file), str(out), "2", "workers"],
+        cwd=ROOT,
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        assert proc.wait(timeout=300) == -signal.SIGKILL
+    finally:  # its cluster's processes, if any is left
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    plan = sw.load_sweep(sweep_file)
+    dbs = [out / co.rel_dir / "study.db" for _, co in plan.cohorts]
+    before = sum(completed_once(db)[0] for db in dbs)
+    assert 2 * 20 <= before < 16 * 20  # the two stored, perhaps more, not all
+    result = sw.run_sweep(plan, out, workers=2, runner_factory=dryrun_faults.scripted)
+    assert result.resumed and result.complete and not result.errors, result.errors
+    assert result.trials_stored == 16 * 20 - before
+    for db in dbs:
+        n, distinct = completed_once(db)
+        assert n == distinct == scheduled(db) == 80
+        with sqlite3.connect(db) as conn:
+            running = conn.execute("SELECT COUNT(*) FROM trials WHERE status = 'running'")
+            assert running.fetchone() == (0,)
+            reasons = conn.execute("SELECT reason FROM trials WHERE status = 'aborted'")
+            assert all("process died" in r for (r,) in reasons)
         assert verify_database(str(db)).ok
