@@ -919,6 +919,7 @@ class SweepResult:
     #: the workers' CPU seconds over the tasks run now, and their largest peak memory (MiB)
     worker_cpu_s: float = 0.0
     worker_peak_rss_mib: float | None = None
+    #: trials completed in the cohorts' databases by this run
     trials_stored: int = 0
     #: of ``trials_stored``, those the workers wrote themselves (`LocalWrite`)
     written_by_workers: int = 0
@@ -1061,6 +1062,8 @@ def run_sweep(
         pending: list[tuple[CohortPlan, str]] = []
         #: per cohort, each participant's completed trials before this run
         completed_at_start: dict[str, dict[str, int]] = {}
+        #: trials this process wrote (results returned by workers elsewhere)
+        client_stored = 0
         try:
             for _cell, cohort in plan.cohorts:
                 folder = out / cohort.rel_dir
@@ -1126,14 +1129,8 @@ def run_sweep(
                         result.errors[name] = " ".join(f"{type(e).__name__}: {e}".split())
                         echo(f"WARNING: {name}: {result.errors[name]}")
                     else:
-                        engine = engines[cohort.rel_dir]
-                        if res.written is None:
-                            result.trials_stored += store_participant(engine, res)
-                        else:  # a worker here wrote them, perhaps in more than one try
-                            now = completed_trials(engine, code).get(code, 0)
-                            new = now - completed_at_start[cohort.rel_dir].get(code, 0)
-                            result.trials_stored += new
-                            result.written_by_workers += new
+                        if res.written is None:  # else a worker here wrote them
+                            client_stored += store_participant(engines[cohort.rel_dir], res)
                         result.worker_cpu_s += res.cpu_s
                         if res.peak_rss_mib is not None:
                             peak = max(peak or 0.0, res.peak_rss_mib)
@@ -1158,6 +1155,13 @@ def run_sweep(
             states = {rel: cohort_state(e, protocols[rel]) for rel, e in engines.items()}
             with contextlib.suppress(Exception):
                 _write_json(out / "manifest.json", plan.manifest(_complete(states)))
+            # the trials completed now, whoever wrote them: also those of a task that failed
+            # after its worker here had written some, or of a try on a worker that was lost
+            for rel, start in completed_at_start.items():
+                result.trials_stored += sum(
+                    n - start.get(c, 0) for c, n in completed_trials(engines[rel]).items()
+                )
+            result.written_by_workers = result.trials_stored - client_stored
             for engine in engines.values():
                 engine.dispose()
     for cell, cohort in plan.cohorts:

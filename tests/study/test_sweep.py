@@ -464,6 +464,38 @@ def test_a_worker_killed_mid_trial_while_writing_itself(tmp_path: Path) -> None:
     assert verify_database(str(db)).ok
 
 
+def test_a_participant_whose_worker_keeps_dying_is_reported_and_its_trials_counted(
+    tmp_path: Path,
+) -> None:
+    """S01's worker dies in every attempt at trial 3 (`dryrun_faults.dies_every_time`): after
+    Dask's allowed failures its task is reported as failed; the other participants complete,
+    and the trials S01's tries wrote (1 and 2) count as stored, not lost."""
+    text = (
+        SWEEP.replace("replicates = 2", "replicates = 1")
+        .replace('"controllers.fisher.eigen_floor_per_m" = [0.5, 1.0]', '"design.sets" = [1]')
+        .replace('"design.sets" = 1\n', "")
+    )
+    plan = sw.load_sweep(write(tmp_path, text))
+    out = tmp_path / "out"
+    result = sw.run_sweep(plan, out, workers=2, runner_factory=dryrun_faults.dies_every_time)
+    assert list(result.errors) == ["c00/r00 S01"] and not result.complete
+    db = out / plan.cells[0].cohorts[0].rel_dir / "study.db"
+    with sqlite3.connect(db) as conn:
+        done = dict(
+            conn.execute(
+                "SELECT p.code, COUNT(*) FROM trials t JOIN participants p"
+                " ON p.id = t.participant_id WHERE t.status = 'completed' GROUP BY p.code"
+            ).fetchall()
+        )
+        running = conn.execute("SELECT COUNT(*) FROM trials WHERE status = 'running'")
+        left_running = running.fetchone()[0]
+    # schedule indices count from 1: trials 1 and 2 completed, each try died in trial 3
+    assert done == {"S01": dryrun_faults.DIES_ALWAYS_AT - 1, "S02": 20, "S03": 20, "S04": 20}
+    assert result.trials_stored == result.written_by_workers == sum(done.values())
+    assert left_running <= 1  # the last try's attempt, stored as aborted on resume
+    assert result.cohorts[0].done == 3
+
+
 # --------------------------------------------------------------------------- real trials
 
 
