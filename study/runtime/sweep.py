@@ -866,9 +866,12 @@ def store_responses(engine: Engine, result: ParticipantResult) -> int:
     return new
 
 
-def cohort_state(engine: Engine, pf: ProtocolFile | None = None) -> dict[str, int]:
-    """Per participant code, its scheduled trials not completed and, given the cohort's
-    protocol ``pf``, its questionnaires due and not answered (0: the participant is done).
+def cohort_state(
+    engine: Engine, pf: ProtocolFile | None = None, codes: Sequence[str] | None = None
+) -> dict[str, int]:
+    """Per participant code (every one, or those in ``codes``), its scheduled trials not
+    completed and, given the cohort's protocol ``pf``, its questionnaires due and not
+    answered (0: the participant is done).
 
     A participant whose trials were stored but not its answers (a sweep stopped in
     between) is not done: its task runs again, and only the answers are new.
@@ -884,8 +887,9 @@ def cohort_state(engine: Engine, pf: ProtocolFile | None = None) -> dict[str, in
             .where(Trial.status.in_(("planned", "running")))
             .group_by(Participant.code)
         ).all()
-        codes = session.scalars(select(Participant.code).order_by(Participant.code)).all()
+        known = session.scalars(select(Participant.code).order_by(Participant.code)).all()
     left = {code: int(n) for code, n in rows}
+    codes = known if codes is None else [c for c in known if c in set(codes)]
     state = {code: left.get(code, 0) for code in codes}
     if pf is not None:  # `due` is empty for a protocol without questionnaires
         for code in codes:
@@ -1143,7 +1147,11 @@ def run_sweep(
                     done += 1
                     if progress is not None:
                         progress(done, total)
-                    states[cohort.rel_dir] = cohort_state(engines[cohort.rel_dir], cohort.protocol)
+                    # only this participant's state changed (`due` for each of a cohort's
+                    # participants after each result would grow with the square of its size)
+                    states[cohort.rel_dir].update(
+                        cohort_state(engines[cohort.rel_dir], cohort.protocol, [code])
+                    )
                     if _done(states[cohort.rel_dir]):
                         _write_json(out / "manifest.json", plan.manifest(_complete(states)))
             except BaseException:

@@ -340,6 +340,11 @@ def test_a_result_delivered_twice_is_stored_once(tmp_path: Path) -> None:
         # the task run again stores only the answers, and a third delivery nothing
         assert sw.store_participant(engine, result) == 0
         assert sw.cohort_state(engine, pf)["S02"] == 0
+        # one participant's state alone, as the sweep reads it after each result
+        assert sw.cohort_state(engine, pf, ["S02"]) == {"S02": 0}
+        assert sw.cohort_state(engine, pf, ["S01", "S09"]) == {
+            "S01": sw.cohort_state(engine, pf)["S01"]
+        }
         assert sw.store_responses(engine, result) == 0
         assert sw.cohort_state(engine)["S01"] == 20
     finally:
