@@ -358,14 +358,18 @@ class StudyGroup(TyperGroup):
 def command_line(ctx: typer.Context, *, always: Sequence[str] = ()) -> str:
     """The command that was run, quoted for the shell: what resume hints repeat.
 
-    Every option given, typed or from the environment (``STUDY_DB``,
-    ``STUDY_DEVICE``), is spelled out, and the options named in ``always``
-    (``participant``, ``db``) even at their defaults, so the line works pasted
-    into another shell.
+    Its positional arguments (a sweep's file), then every option given, typed or
+    from the environment (``STUDY_DB``, ``STUDY_DEVICE``), are spelled out, and
+    the options named in ``always`` (``participant``, ``db``) even at their
+    defaults, so the line works pasted into another shell.
     """
     from enum import Enum
 
     args = ["study", ctx.info_name or ""]
+    for param in ctx.command.params:  # positional arguments first, as given
+        value = ctx.params.get(param.name) if param.name is not None else None
+        if param.param_type_name == "argument" and value is not None:
+            args += [str(v) for v in (value if isinstance(value, list | tuple) else [value])]
     for param in ctx.command.params:
         name = param.name
         if name is None or param.param_type_name != "option" or not param.opts:

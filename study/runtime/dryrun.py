@@ -441,7 +441,7 @@ class _Worker:
 
 
 @contextlib.contextmanager
-def _sigint_ignored() -> Iterator[None]:
+def sigint_ignored() -> Iterator[None]:
     """Ignore SIGINT meanwhile (main thread only): a worker started now inherits SIG_IGN.
 
     Python keeps an inherited SIG_IGN for SIGINT, so a worker ignores a
@@ -518,7 +518,7 @@ class _Workers:
             name=f"dry-run worker {len(self.pids) + 1}",
             daemon=True,
         )
-        with one_thread_per_worker(), _sigint_ignored():
+        with one_thread_per_worker(), sigint_ignored():
             process.start()
         child.close()
         assert process.pid is not None
@@ -606,7 +606,7 @@ class _Workers:
 
     def _stop(self, reason: str, *, interrupted: bool) -> None:
         """Stop every worker (SIGTERM, then SIGKILL after `STOP_GRACE_S`); abort what is left."""
-        with _sigint_ignored():
+        with sigint_ignored():
             for worker in self.workers:
                 if worker.process.is_alive():
                     worker.process.terminate()

@@ -993,17 +993,22 @@ def dask_client(scheduler: str | None, workers: int, echo: Callable[[str], None]
         finally:
             client.close()
         return
+    from study.runtime.dryrun import sigint_ignored
+
     try:
-        cluster = LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            # loopback only; the scheduler's HTTP server on a free port, not a fixed 8787
-            # that another local cluster may hold
-            host="127.0.0.1",
-            dashboard_address="127.0.0.1:0",
-            silence_logs=logging.ERROR,
-        )
+        # the worker processes inherit SIGINT ignored: a terminal's Ctrl-C reaches the whole
+        # process group, and only this process should act on it (it closes the cluster)
+        with sigint_ignored():
+            cluster = LocalCluster(
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                # loopback only; the scheduler's HTTP server on a free port, not a fixed 8787
+                # that another local cluster may hold
+                host="127.0.0.1",
+                dashboard_address="127.0.0.1:0",
+                silence_logs=logging.ERROR,
+            )
     except Exception as e:
         raise ClusterError(" ".join(f"cannot start a local Dask cluster: {e}".split())) from None
     try:

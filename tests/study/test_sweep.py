@@ -743,3 +743,62 @@ def test_a_sweep_killed_while_its_workers_write_resumes_with_every_trial_once(
             reasons = conn.execute("SELECT reason FROM trials WHERE status = 'aborted'")
             assert all("process died" in r for (r,) in reasons)
         assert verify_database(str(db)).ok
+
+
+@pytest.mark.slow
+def test_ctrl_c_at_a_terminal_stops_the_sweep_cleanly_and_says_how_to_resume(
+    tmp_path: Path,
+) -> None:
+    """SIGINT to the whole process group, as a terminal's Ctrl-C sends it: the workers ignore
+    it (no traceback of theirs), the sweep exits 130 with the command that resumes it, no
+    process is left, and that command completes the sweep with every trial once."""
+    import shlex
+
+    text = (
+        SWEEP.replace("replicates = 2", "replicates = 1")
+        .replace('"controllers.fisher.eigen_floor_per_m" = [0.5, 1.0]', '"design.sets" = [1]')
+        .replace('"design.sets" = 1\n', "")
+    )
+    sweep_file = write(tmp_path, text)
+    out = tmp_path / "out"
+    study = Path(sys.executable).parent / "study"
+    cmd = [str(study), "sweep", str(sweep_file), "--out", str(out), "--workers", "2", "--no-report"]
+    proc = subprocess.Popen(
+        cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    db = out / "cells" / "c00" / "r00" / "study.db"
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            if db.exists():
+                with contextlib.suppress(sqlite3.OperationalError):
+                    if completed_once(db)[0] >= 20:
+                        break
+            time.sleep(0.2)
+        assert proc.poll() is None, "the sweep ended before it could be interrupted"
+        os.killpg(proc.pid, signal.SIGINT)
+        output, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, output
+    assert "Traceback" not in output, output
+    # nothing of its process group is left (an exited child may be a zombie for a moment,
+    # until the init process reaps it)
+    deadline = time.monotonic() + 20
+    while True:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        assert time.monotonic() < deadline, "a process of the interrupted sweep is still running"
+        time.sleep(0.2)
+    (hint,) = [line for line in output.splitlines() if "resume with" in line]
+    resume = shlex.split(hint.split("`")[1])
+    assert resume[:3] == ["study", "sweep", str(sweep_file)]
+    again = subprocess.run([str(study), *resume[1:]], capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "1 of 1 cohorts complete" in again.stdout
+    n, distinct = completed_once(db)
+    assert n == distinct == scheduled(db) == 80
