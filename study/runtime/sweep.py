@@ -626,6 +626,19 @@ def simulate_participant(
     cpu0, wall0 = time.process_time(), time.perf_counter()
     pf = parse_protocol_text(protocol_text, source_path)
     factory = runner_factory or dryrun.make_simulated_runner
+
+    def result(error: str | None, **what: Any) -> ParticipantResult:
+        return ParticipantResult(
+            code,
+            error=error,
+            cpu_s=time.process_time() - cpu0,
+            wall_s=time.perf_counter() - wall0,
+            peak_rss_mib=peak_rss_mib(),
+            host=socket.gethostname(),
+            pid=os.getpid(),
+            **what,
+        )
+
     if local is not None and local.here():
         before = _completed(local.db, code)
 
@@ -636,17 +649,7 @@ def simulate_participant(
             error = dryrun.run_participant_to_end(
                 local.db, code, pf, Path(local.rescue_dir), guarded
             )
-        return ParticipantResult(
-            code,
-            [],
-            error,
-            cpu_s=time.process_time() - cpu0,
-            wall_s=time.perf_counter() - wall0,
-            peak_rss_mib=peak_rss_mib(),
-            host=socket.gethostname(),
-            pid=os.getpid(),
-            written=_completed(local.db, code) - before,
-        )
+        return result(error, attempts=[], written=_completed(local.db, code) - before)
     with tempfile.TemporaryDirectory(prefix="study-sweep-", dir=_scratch_dir()) as tmp:
         db = str(Path(tmp) / "study.db")
         init_study(db, pf, allow_unbalanced=True, simulated=True)
@@ -658,17 +661,7 @@ def simulate_participant(
             responses = read_responses(engine, code)
         finally:
             engine.dispose()
-    return ParticipantResult(
-        code,
-        attempts,
-        error,
-        cpu_s=time.process_time() - cpu0,
-        wall_s=time.perf_counter() - wall0,
-        peak_rss_mib=peak_rss_mib(),
-        host=socket.gethostname(),
-        pid=os.getpid(),
-        responses=responses,
-    )
+    return result(error, attempts=attempts, responses=responses)
 
 
 def _scratch_dir() -> str | None:

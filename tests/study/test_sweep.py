@@ -51,6 +51,14 @@ replicates = 2
 """
 
 
+#: one cell, one replicate: a single cohort of 4 participants x 1 set
+ONE_COHORT = (
+    SWEEP.replace("replicates = 2", "replicates = 1")
+    .replace('"controllers.fisher.eigen_floor_per_m" = [0.5, 1.0]', '"design.sets" = [1]')
+    .replace('"design.sets" = 1\n', "")
+)
+
+
 def write(tmp_path: Path, text: str = SWEEP, name: str = "sweep.toml") -> Path:
     path = tmp_path / name
     path.write_text(text)
@@ -447,11 +455,7 @@ def test_a_worker_killed_mid_trial_while_writing_itself(tmp_path: Path) -> None:
     ("process died") and runs the trial again."""
     from study.record.verify import verify_database
 
-    text = (
-        SWEEP.replace("replicates = 2", "replicates = 1")
-        .replace('"controllers.fisher.eigen_floor_per_m" = [0.5, 1.0]', '"design.sets" = [1]')
-        .replace('"design.sets" = 1\n', "")
-    )
+    text = ONE_COHORT
     plan = sw.load_sweep(write(tmp_path, text))
     out = tmp_path / "out"
     result = sw.run_sweep(plan, out, workers=2, runner_factory=dryrun_faults.dies_once)
@@ -475,11 +479,7 @@ def test_a_participant_whose_worker_keeps_dying_is_reported_and_its_trials_count
     """S01's worker dies in every attempt at trial 3 (`dryrun_faults.dies_every_time`): after
     Dask's allowed failures its task is reported as failed; the other participants complete,
     and the trials S01's tries wrote (1 and 2) count as stored, not lost."""
-    text = (
-        SWEEP.replace("replicates = 2", "replicates = 1")
-        .replace('"controllers.fisher.eigen_floor_per_m" = [0.5, 1.0]', '"design.sets" = [1]')
-        .replace('"design.sets" = 1\n', "")
-    )
+    text = ONE_COHORT
     plan = sw.load_sweep(write(tmp_path, text))
     out = tmp_path / "out"
     result = sw.run_sweep(plan, out, workers=2, runner_factory=dryrun_faults.dies_every_time)
@@ -655,13 +655,14 @@ def test_real_scheduler_two_workers_one_killed(
         _stop(procs)
 
 
-def test_a_sweep_killed_mid_write_resumes_with_every_trial_once(tmp_path: Path) -> None:
-    """SIGKILL of the sweep's process after an attempt was marked running, before its write."""
+def killed_sweep(tmp_path: Path, *args: str) -> tuple[Path, Path, int]:
+    """Run `sweep_killed.py` on the test sweep with ``args`` until it dies by SIGKILL:
+    (sweep file, its folder, the dead process's pid)."""
     sweep_file = write(tmp_path)
     out = tmp_path / "out"
     script = Path(__file__).with_name("sweep_killed.py")
     proc = subprocess.Popen(
-        [sys.executable, str(script), str(sweep_file), str(out), "30"],
+        [sys.executable, str(script), str(sweep_file), str(out), *args],
         cwd=ROOT,
         start_new_session=True,
         stdout=subprocess.DEVNULL,
@@ -669,9 +670,15 @@ def test_a_sweep_killed_mid_write_resumes_with_every_trial_once(tmp_path: Path) 
     )
     try:
         assert proc.wait(timeout=300) == -signal.SIGKILL
-    finally:  # its cluster's worker processes are orphans now
+    finally:  # its cluster's processes, if any is left
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
+    return sweep_file, out, proc.pid
+
+
+def test_a_sweep_killed_mid_write_resumes_with_every_trial_once(tmp_path: Path) -> None:
+    """SIGKILL of the sweep's process after an attempt was marked running, before its write."""
+    sweep_file, out, pid = killed_sweep(tmp_path, "30")
     dbs = [out / co.rel_dir / "study.db" for _, co in sw.load_sweep(sweep_file).cohorts]
     left = {}
     for db in dbs:  # the 30th write: the attempt it was to write stays running
@@ -679,7 +686,7 @@ def test_a_sweep_killed_mid_write_resumes_with_every_trial_once(tmp_path: Path) 
             rows = conn.execute("SELECT pid FROM trials WHERE status = 'running'").fetchall()
         if rows:
             left[db] = rows
-    assert list(left.values()) == [[(proc.pid,)]]
+    assert list(left.values()) == [[(pid,)]]
     (hit,) = left
     plan = sw.load_sweep(sweep_file)
     result = sw.run_sweep(
@@ -712,21 +719,7 @@ def test_a_sweep_killed_while_its_workers_write_resumes_with_every_trial_once(
     (`sweep_killed.py ... workers`): the resumed sweep completes every trial once."""
     from study.record.verify import verify_database
 
-    sweep_file = write(tmp_path)
-    out = tmp_path / "out"
-    script = Path(__file__).with_name("sweep_killed.py")
-    proc = subprocess.Popen(
-        [sys.executable, str(script), str(sweep_file), str(out), "2", "workers"],
-        cwd=ROOT,
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        assert proc.wait(timeout=300) == -signal.SIGKILL
-    finally:  # its cluster's processes, if any is left
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
+    sweep_file, out, _pid = killed_sweep(tmp_path, "2", "workers")
     plan = sw.load_sweep(sweep_file)
     dbs = [out / co.rel_dir / "study.db" for _, co in plan.cohorts]
     before = sum(completed_once(db)[0] for db in dbs)
@@ -754,11 +747,7 @@ def test_ctrl_c_at_a_terminal_stops_the_sweep_cleanly_and_says_how_to_resume(
     process is left, and that command completes the sweep with every trial once."""
     import shlex
 
-    text = (
-        SWEEP.replace("replicates = 2", "replicates = 1")
-        .replace('"controllers.fisher.eigen_floor_per_m" = [0.5, 1.0]', '"design.sets" = [1]')
-        .replace('"design.sets" = 1\n', "")
-    )
+    text = ONE_COHORT
     sweep_file = write(tmp_path, text)
     out = tmp_path / "out"
     study = Path(sys.executable).parent / "study"
