@@ -66,9 +66,10 @@ is due (`cohort_state`).
 
 - **Resume.** Run the same command again with the same ``--out``: the
   manifest and the sweep file must match; participants who are done get
-  no task, and a returned trial whose schedule index is already completed
-  in the cohort's database, or an answer already stored for its occasion,
-  is not stored again. A sweep stopped between a participant's trials and
+  no task, a worker here runs only a participant's trials not yet
+  completed, and a returned trial whose schedule index is already
+  completed in the cohort's database, or an answer already stored for its
+  occasion, is not stored again. A sweep stopped between a participant's trials and
   its answers runs that participant again and stores only the answers.
 - **A lost worker.** Dask runs its tasks again on another worker
   (``distributed.scheduler.allowed-failures`` times; then the participant
@@ -77,7 +78,8 @@ is due (`cohort_state`).
   that died mid-trial left that attempt running; the task run again
   stores it as aborted ("process died", as `study run` does) and runs the
   trial again, so no trial is completed twice.
-- **Ctrl-C** cancels the tasks and closes the cluster; what was stored
+- **Ctrl-C** cancels the tasks and closes the cluster (a local cluster's
+  workers ignore the terminal's SIGINT, as the dry-run's do); what was stored
   stays (an attempt a closing worker had in progress is stored as aborted
   when the sweep resumes), and the next run resumes it.
 
