@@ -302,6 +302,8 @@ class _StopPoints:
     """A worker's trial runner with `_Stop`'s safe points around it."""
 
     runner: TrialRunner
+    #: the caller's own check at the same point (raises to stop: `run_participant_to_end`)
+    before_attempt: Callable[[], None] | None = None
     name: str = field(init=False)
 
     def __post_init__(self) -> None:
@@ -312,6 +314,8 @@ class _StopPoints:
 
     def station(self) -> Station:
         _Stop.check()  # before the next attempt is marked running
+        if self.before_attempt is not None:
+            self.before_attempt()
         return self.runner.station()
 
     def run(self, spec: TrialSpec, recorder: TrialRecorder) -> TrialOutcome:
@@ -323,11 +327,19 @@ class _StopPoints:
 
 
 def run_participant_to_end(
-    db: str, code: str, pf: ProtocolFile, rescue_dir: Path, runner_factory: RunnerFactory
+    db: str,
+    code: str,
+    pf: ProtocolFile,
+    rescue_dir: Path,
+    runner_factory: RunnerFactory,
+    before_attempt: Callable[[], None] | None = None,
 ) -> str | None:
     """Worker: run ``code``'s pending trials until none is left (or it keeps failing); the error.
 
-    KeyboardInterrupt (a stop request, `_Stop`) propagates. Once the runner
+    KeyboardInterrupt (a stop request, `_Stop`) propagates. ``before_attempt``
+    is called before each attempt is marked running; an exception from it
+    ends the run with nothing left running (a sweep's worker stops so once
+    the sweep's process is gone). Once the runner
     is open, everything allocated so far (modules, the scene, the policy) is
     moved out of the garbage collector's generations (`gc.freeze`): the
     collections that the trials' many small objects set off then no longer
@@ -341,7 +353,7 @@ def run_participant_to_end(
     from study.runtime.session import run_participant
     from study.runtime.simulated_answers import SimulatedAsker
 
-    runner = _StopPoints(runner_factory(pf, code))
+    runner = _StopPoints(runner_factory(pf, code), before_attempt)
     asker_engine = storage.open_engine(db) if pf.protocol.questionnaires is not None else None
     # the answers' own seed, apart from the traits' and the trials' streams
     asker = (

@@ -525,6 +525,15 @@ class LocalWrite:
             return False
         return self.client_start is None or _start_time(self.client_pid) == self.client_start
 
+    def check_client(self) -> None:
+        """`SweepError` once the sweep's process is gone: checked before each attempt is
+        marked running, so a worker it orphaned starts no new trial and leaves none half-done."""
+        if not self.client_alive():
+            raise SweepError(
+                f"the sweep's process (pid {self.client_pid}) is gone; the worker starts"
+                " no new trial (run the sweep again to resume)"
+            )
+
 
 def write_token(out: Path) -> str:
     """A new random token in ``out`` (`TOKEN_FILE`): workers that read it see this folder."""
@@ -546,36 +555,6 @@ def local_write(out: Path, rel_dir: str, token: str) -> LocalWrite:
         client_pid=os.getpid(),
         client_start=_start_time(os.getpid()),
     )
-
-
-@dataclass
-class _WhileClientLives:
-    """A trial runner that starts no attempt once the sweep's process is gone (`LocalWrite`):
-    the check comes before the attempt is marked running, so none is left half-done."""
-
-    runner: Any
-    local: LocalWrite
-    name: str = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.name = self.runner.name
-
-    def open(self) -> None:
-        self.runner.open()
-
-    def station(self) -> Any:
-        if not self.local.client_alive():
-            raise SweepError(
-                f"the sweep's process (pid {self.local.client_pid}) is gone; the worker starts"
-                " no new trial (run the sweep again to resume)"
-            )
-        return self.runner.station()
-
-    def run(self, spec: Any, recorder: Any) -> Any:
-        return self.runner.run(spec, recorder)
-
-    def close(self) -> None:
-        self.runner.close()
 
 
 def completed_trials(engine: Engine, code: str | None = None) -> dict[str, int]:
@@ -643,13 +622,9 @@ def simulate_participant(
 
     if local is not None and local.here():
         before = _completed(local.db, code)
-
-        def guarded(pf: ProtocolFile, code: str) -> Any:
-            return _WhileClientLives(factory(pf, code), local)
-
         with threadpool_limits(1):
             error = dryrun.run_participant_to_end(
-                local.db, code, pf, Path(local.rescue_dir), guarded
+                local.db, code, pf, Path(local.rescue_dir), factory, local.check_client
             )
         return result(error, attempts=[], written=_completed(local.db, code) - before)
     with tempfile.TemporaryDirectory(prefix="study-sweep-", dir=_scratch_dir()) as tmp:
@@ -884,7 +859,8 @@ def cohort_state(
         ).all()
         known = session.scalars(select(Participant.code).order_by(Participant.code)).all()
     left = {code: int(n) for code, n in rows}
-    codes = known if codes is None else [c for c in known if c in set(codes)]
+    wanted = None if codes is None else set(codes)
+    codes = [c for c in known if wanted is None or c in wanted]
     state = {code: left.get(code, 0) for code in codes}
     if pf is not None:  # `due` is empty for a protocol without questionnaires
         for code in codes:

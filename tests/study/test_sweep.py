@@ -655,6 +655,15 @@ def test_real_scheduler_two_workers_one_killed(
         _stop(procs)
 
 
+def assert_every_trial_once(db: Path) -> None:
+    """Each of the cohort's 80 scheduled trials completed once, and none left running."""
+    n, distinct = completed_once(db)
+    assert n == distinct == scheduled(db) == 80
+    with sqlite3.connect(db) as conn:
+        running = conn.execute("SELECT COUNT(*) FROM trials WHERE status = 'running'")
+        assert running.fetchone() == (0,)
+
+
 def killed_sweep(tmp_path: Path, *args: str) -> tuple[Path, Path, int]:
     """Run `sweep_killed.py` on the test sweep with ``args`` until it dies by SIGKILL:
     (sweep file, its folder, the dead process's pid)."""
@@ -694,11 +703,7 @@ def test_a_sweep_killed_mid_write_resumes_with_every_trial_once(tmp_path: Path) 
     )
     assert result.resumed and result.complete and not result.errors
     for db in dbs:
-        n, distinct = completed_once(db)
-        assert n == distinct == scheduled(db) == 80
-        with sqlite3.connect(db) as conn:
-            running = conn.execute("SELECT COUNT(*) FROM trials WHERE status = 'running'")
-            assert running.fetchone() == (0,)
+        assert_every_trial_once(db)
     for db in dbs:
         with sqlite3.connect(db) as conn:
             reasons = conn.execute("SELECT reason FROM trials WHERE status = 'aborted'").fetchall()
@@ -728,11 +733,8 @@ def test_a_sweep_killed_while_its_workers_write_resumes_with_every_trial_once(
     assert result.resumed and result.complete and not result.errors, result.errors
     assert result.trials_stored == 16 * 20 - before
     for db in dbs:
-        n, distinct = completed_once(db)
-        assert n == distinct == scheduled(db) == 80
+        assert_every_trial_once(db)
         with sqlite3.connect(db) as conn:
-            running = conn.execute("SELECT COUNT(*) FROM trials WHERE status = 'running'")
-            assert running.fetchone() == (0,)
             reasons = conn.execute("SELECT reason FROM trials WHERE status = 'aborted'")
             assert all("process died" in r for (r,) in reasons)
         assert verify_database(str(db)).ok
