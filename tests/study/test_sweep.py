@@ -290,17 +290,20 @@ def test_scripted_sweep_stores_every_trial_once_and_resumes(
     assert [c["id"] for c in manifest["cells"]] == ["c00", "c01"]
     assert not all(co["complete"] for c in manifest["cells"] for co in c["cohorts"])
     first = {rel for rel, _ in stored}
+    not_done = sum(n > 0 for n in _states(out, plan).values())
     result = sw.run_sweep(
         plan, out, workers=2, runner_factory=dryrun_faults.scripted, worker_writes=worker_writes
     )
     assert result.resumed and result.complete and not result.errors
+    # a task for every participant not done, and for no other: not for the three stored
+    assert result.tasks == not_done
     if worker_writes:
-        # the three stored participants got no task, nor did those whose worker had written
-        # every trial (at most one per worker) before its result reached the sweep's process
-        assert 16 - 3 - 2 <= result.tasks <= 16 - 3
+        # nor for those whose worker had written every trial before the interruption
+        # without their result reaching the sweep's process (how many depends on timing)
+        assert not_done <= 16 - 3
         assert result.written_by_workers == result.trials_stored > 0
     else:
-        assert result.tasks == 16 - 3  # the three stored participants got no task
+        assert not_done == 16 - 3  # only what reached the sweep's process is stored
         assert result.written_by_workers == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert all(co["complete"] for c in manifest["cells"] for co in c["cohorts"])
@@ -322,6 +325,52 @@ def test_scripted_sweep_stores_every_trial_once_and_resumes(
     assert first
     again = sw.run_sweep(plan, out, workers=1, runner_factory=dryrun_faults.scripted)
     assert again.tasks == 0 and again.trials_stored == 0 and again.complete
+
+
+def _states(out: Path, plan: sw.SweepPlan) -> dict[tuple[str, str], int]:
+    """`sw.cohort_state` of every cohort of ``plan`` in ``out``, by (cohort, participant)."""
+    from study.record import database as storage
+
+    states = {}
+    for _cell, cohort in plan.cohorts:
+        engine = storage.open_engine(str(out / cohort.rel_dir / "study.db"))
+        try:
+            state = sw.cohort_state(engine, cohort.protocol)
+        finally:
+            engine.dispose()
+        states.update({(cohort.rel_dir, code): n for code, n in state.items()})
+    return states
+
+
+def _worker_state() -> dict[str, object]:
+    """What a worker process is like before its first task (run on each by `Client.run`)."""
+    return {
+        "parent": os.getppid(),
+        "preloaded": [m for m in sw.WORKER_PRELOAD if m in sys.modules],
+        "sigint_ignored": signal.getsignal(signal.SIGINT) == signal.SIG_IGN,
+        "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+    }
+
+
+@pytest.mark.parametrize("fork", [True, False], ids=["forked", "spawned"])
+def test_local_workers_start_with_the_trial_path_imported_when_forked(fork: bool) -> None:
+    # `Client.run` pickles the function by reference, so a spawned worker imports this test
+    # module (and with it `study.runtime.sweep` and the scene) to run it; the simulated
+    # participant and the runner come only with the fork server's preload
+    beyond = {"study.participants.behaviour", "study.runtime.teleop", "study.runtime.session"}
+    with sw.dask_client(None, 2, print, fork=fork) as client:
+        client.wait_for_workers(2, timeout=60)
+        states = list(client.run(_worker_state).values())
+    assert len(states) == 2
+    for state in states:
+        assert state["sigint_ignored"] and state["blas_threads"] == "1", state
+        if fork:
+            # forked by the fork server, not spawned by this process
+            assert state["parent"] != os.getpid()
+            assert state["preloaded"] == list(sw.WORKER_PRELOAD), state
+        else:
+            assert state["parent"] == os.getpid()
+            assert not beyond & set(state["preloaded"]), state  # type: ignore[arg-type]
 
 
 def test_a_result_delivered_twice_is_stored_once(tmp_path: Path) -> None:
