@@ -979,10 +979,14 @@ def forked_workers(preload: Sequence[str] = WORKER_PRELOAD) -> Iterator[None]:
     ends); it holds no PyBullet client and no database connection, so a fork of it holds
     nothing of another worker. Dask chooses the start method when it starts or restarts a
     worker (``distributed.worker.multiprocessing-method``), so this holds for the
-    cluster's whole life.
+    cluster's whole life. Where multiprocessing has no fork server (Windows), the workers
+    are spawned.
     """
     import multiprocessing.forkserver
 
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        yield
+        return
     import dask
     from distributed.utils import get_mp_context
 

@@ -373,6 +373,16 @@ def test_local_workers_start_with_the_trial_path_imported_when_forked(fork: bool
             assert not beyond & set(state["preloaded"]), state  # type: ignore[arg-type]
 
 
+def test_without_a_fork_server_the_local_workers_are_spawned(monkeypatch) -> None:
+    import multiprocessing
+
+    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])
+    with sw.dask_client(None, 1, print) as client:
+        client.wait_for_workers(1, timeout=60)
+        (state,) = client.run(_worker_state).values()
+    assert state["parent"] == os.getpid() and state["sigint_ignored"], state
+
+
 def test_a_result_delivered_twice_is_stored_once(tmp_path: Path) -> None:
     from study.record import database as storage
     from study.runtime.session import init_study
