@@ -996,8 +996,13 @@ def forked_workers(preload: Sequence[str] = WORKER_PRELOAD) -> Iterator[None]:
         # Dask sets its own preload list once, at its first call; this list replaces it
         # (Dask's is `distributed` and the packages it depends on, which these import)
         get_mp_context().set_forkserver_preload(list(preload))
-        with one_thread_per_worker(), sigint_ignored():
-            multiprocessing.forkserver.ensure_running()
+        try:
+            with one_thread_per_worker(), sigint_ignored():
+                multiprocessing.forkserver.ensure_running()
+        except (OSError, ValueError) as e:
+            raise ClusterError(
+                " ".join(f"cannot start the fork server of the local Dask workers: {e}".split())
+            ) from None
         yield
 
 

@@ -383,6 +383,22 @@ def test_without_a_fork_server_the_local_workers_are_spawned(monkeypatch) -> Non
     assert state["parent"] == os.getpid() and state["sigint_ignored"], state
 
 
+def test_a_fork_server_that_cannot_start_is_one_line(monkeypatch) -> None:
+    import multiprocessing.forkserver
+
+    from study.errors import ClusterError
+
+    def refuse() -> None:
+        raise OSError("[Errno 24] Too many open files")
+
+    monkeypatch.setattr(multiprocessing.forkserver, "ensure_running", refuse)
+    with pytest.raises(ClusterError) as caught, sw.dask_client(None, 1, print):
+        pass
+    assert str(caught.value) == (
+        "cannot start the fork server of the local Dask workers: [Errno 24] Too many open files"
+    )
+
+
 def test_a_result_delivered_twice_is_stored_once(tmp_path: Path) -> None:
     from study.record import database as storage
     from study.runtime.session import init_study
