@@ -31,12 +31,6 @@ overhead.
 ``worker_writes=False``, where every participant's results return to the
 sweep's process, which writes them (the path of workers on another
 machine), and its overhead against the same dry-run.
-
-``--spawned`` adds another: the sweep on 2 workers each spawned afresh
-(``fork_workers=False``, as before the workers were forked from a fork
-server with the trial path imported), and its overhead against the same
-dry-run. After each part the fork server is stopped, so that every sweep
-pays for starting its own, as a ``study sweep`` command does.
 """
 
 from __future__ import annotations
@@ -63,11 +57,6 @@ def main() -> None:
         action="store_true",
         help="also run the sweep on 2 workers whose results the client writes",
     )
-    parser.add_argument(
-        "--spawned",
-        action="store_true",
-        help="also run the sweep on 2 workers spawned afresh (not forked from a fork server)",
-    )
     args = parser.parse_args()
 
     from study.config.protocol import load_protocol
@@ -89,16 +78,11 @@ def main() -> None:
     # the cohort's protocol file, as the sweep writes it, for the dry-run
     cohort_file = base / "cohort.toml"
     cohort_file.write_text(plan.cells[0].cohorts[0].protocol.toml_text)
-    effs, overs = [], []
-    extra_overs: dict[str, list[float]] = {"sweep-2c": [], "sweep-2s": []}
+    effs, overs, client_overs = [], [], []
     for rep in range(args.repeats):
         # odd repeats run the three parts in the reverse order, so that a drift of the
         # machine's speed does not always favour the same side
-        order = (
-            ["sweep-1", "sweep-2", "dry-run"]
-            + (["sweep-2c"] if args.client_writes else [])
-            + (["sweep-2s"] if args.spawned else [])
-        )
+        order = ["sweep-1", "sweep-2", "dry-run"] + (["sweep-2c"] if args.client_writes else [])
         if rep % 2:
             order.reverse()
         walls: dict[str, float] = {}
@@ -120,24 +104,15 @@ def main() -> None:
                 print(f"dry-run, 2 workers: {walls[part]:.1f} s wall; CPU {cpus[part]:.1f} s")
                 continue
             n = int(part.removeprefix("sweep-")[0])
-            client, spawned = part.endswith("c"), part.endswith("s")
-            result = run_sweep(
-                plan,
-                out,
-                workers=n,
-                echo=lambda _m: None,
-                worker_writes=not client,
-                fork_workers=not spawned,
-            )
+            client = part.endswith("c")
+            result = run_sweep(plan, out, workers=n, echo=lambda _m: None, worker_writes=not client)
             walls[part] = time.perf_counter() - t0
-            _stop_fork_server()
             cpus[part] = _cpu_s() - cpu0
             assert result.complete, result.errors
             assert (result.written_by_workers == 0) == client
             _, steps = sample_hash(out / "cells/c00/r00/study.db")
             print(
-                f"sweep, {n} worker(s){', the client writes' if client else ''}"
-                f"{', spawned' if spawned else ''}:"
+                f"sweep, {n} worker(s){', the client writes' if client else ''}:"
                 f" {walls[part]:.1f} s wall; CPU {cpus[part]:.1f} s; workers' tasks' CPU"
                 f" {result.worker_cpu_s:.1f} s, {result.worker_cpu_s / steps * 1e6:.0f} us per step"
                 f" ({steps} steps); peak worker memory {result.worker_peak_rss_mib:.0f} MiB"
@@ -154,50 +129,37 @@ def main() -> None:
             f" Dask overhead {over * 100:+.1f} % ({per_task:+.2f} s per participant task);"
             f" same samples as the dry-run: {same}"
         )
-        for part, what in (("sweep-2c", "the client writing"), ("sweep-2s", "spawned workers")):
-            if part not in walls:
-                continue
-            part_over = walls[part] / walls["dry-run"] - 1
-            extra_overs[part].append(part_over)
-            same_p = sample_hash(base / f"r{rep}-{part}" / "cells/c00/r00/study.db") == (
+        if args.client_writes:
+            client_over = walls["sweep-2c"] / walls["dry-run"] - 1
+            client_overs.append(client_over)
+            same_c = sample_hash(base / f"r{rep}-sweep-2c" / "cells/c00/r00/study.db") == (
                 sample_hash(base / f"r{rep}-dry-run" / "study.db")
             )
             print(
-                f"  {what}: Dask overhead {part_over * 100:+.1f} %;"
-                f" same samples as the dry-run: {same_p}"
+                f"  the client writing: Dask overhead {client_over * 100:+.1f} %;"
+                f" same samples as the dry-run: {same_c}"
             )
-            same = same and same_p
+            same = same and same_c
         if not same:
             sys.exit(1)
     if args.repeats > 1:
-        extra = "".join(
-            f"; {what} {statistics.median(extra_overs[part]) * 100:+.1f} %"
-            for part, what in (("sweep-2c", "the client writing"), ("sweep-2s", "spawned workers"))
-            if extra_overs[part]
-        )
         print(
             f"median of {args.repeats} repeats: parallel efficiency"
-            f" {statistics.median(effs):.3f}; Dask overhead"
-            f" {statistics.median(overs) * 100:+.1f} %{extra}"
+            f" {statistics.median(effs):.3f}; Dask overhead {statistics.median(overs) * 100:+.1f} %"
+            + (
+                f"; the client writing {statistics.median(client_overs) * 100:+.1f} %"
+                if client_overs
+                else ""
+            )
         )
 
 
 def _cpu_s() -> float:
-    """CPU seconds of this process and of its ended children (worker processes once reaped;
-    the fork server's workers once the fork server is stopped, `_stop_fork_server`)."""
-    own, ended = (
-        resource.getrusage(resource.RUSAGE_SELF),
-        resource.getrusage(resource.RUSAGE_CHILDREN),
-    )
+    """CPU seconds of this process and of its ended children (the worker processes, once
+    the cluster or the dry-run has closed and reaped them)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    ended = resource.getrusage(resource.RUSAGE_CHILDREN)
     return own.ru_utime + own.ru_stime + ended.ru_utime + ended.ru_stime
-
-
-def _stop_fork_server() -> None:
-    """Stop multiprocessing's fork server of this process, if one runs (the next sweep starts
-    its own). multiprocessing has no public call for it; its own tests use this one."""
-    import multiprocessing.forkserver
-
-    multiprocessing.forkserver._forkserver._stop()
 
 
 if __name__ == "__main__":

@@ -61,11 +61,6 @@ and session. Where the task's results go depends on where the worker runs:
   process writes them into the cohort's database (`store_participant`,
   `store_responses`).
 
-A local cluster's workers are forked from multiprocessing's fork server,
-which imported Dask and the trial path once (`forked_workers`); a spawned
-worker imports them itself, about 2.5 s of CPU each here, on the cores the
-trials need.
-
 A participant is done when every trial is completed and no questionnaire
 is due (`cohort_state`).
 
@@ -946,75 +941,12 @@ def _check_folder(plan: SweepPlan, out: Path) -> bool:
     return True
 
 
-#: what a local cluster's worker processes have imported before their first task: the trial
-#: path of a simulated participant (the dry-run's runner, session and answers) and Dask
-WORKER_PRELOAD = (
-    "distributed",
-    "study.runtime.sweep",
-    "study.runtime.dryrun",
-    "study.runtime.session",
-    "study.runtime.simulated_answers",
-    "study.runtime.teleop",
-    "study.runtime.trial_loop",
-    "study.participants.behaviour",
-    "study.participants.script",
-    "study.sim.scene",
-    "ngsc.controllers",
-)
-
-
 @contextlib.contextmanager
-def forked_workers(preload: Sequence[str] = WORKER_PRELOAD) -> Iterator[None]:
-    """Meanwhile, a local cluster's worker processes are forked from multiprocessing's fork
-    server, which imported ``preload`` once, instead of each spawned afresh.
-
-    A spawned worker imports Dask and the trial path itself (about 2.5 s of CPU here,
-    on the same cores as the trials). The fork server is a process of its own, started
-    here with the workers' environment: single-threaded BLAS (`one_thread_per_worker`) and
-    SIGINT ignored (`sigint_ignored`), both of which a forked worker inherits from it, not
-    from this process. So are the other environment variables: a worker sees this
-    process's environment as it was when the fork server started (and the variables Dask
-    sets for its workers), not a change made here since. The fork server stays for this
-    process's later clusters (multiprocessing keeps one, and stops it when this process
-    ends); it holds no PyBullet client and no database connection, so a fork of it holds
-    nothing of another worker. Dask chooses the start method when it starts or restarts a
-    worker (``distributed.worker.multiprocessing-method``), so this holds for the
-    cluster's whole life. Where multiprocessing has no fork server (Windows), the workers
-    are spawned.
-    """
-    import multiprocessing.forkserver
-
-    if "forkserver" not in multiprocessing.get_all_start_methods():
-        yield
-        return
-    import dask
-    from distributed.utils import get_mp_context
-
-    from study.runtime.dryrun import one_thread_per_worker, sigint_ignored
-
-    with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
-        # Dask sets its own preload list once, at its first call; this list replaces it
-        # (Dask's is `distributed` and the packages it depends on, which these import)
-        get_mp_context().set_forkserver_preload(list(preload))
-        try:
-            with one_thread_per_worker(), sigint_ignored():
-                multiprocessing.forkserver.ensure_running()
-        except (OSError, ValueError) as e:
-            raise ClusterError(
-                " ".join(f"cannot start the fork server of the local Dask workers: {e}".split())
-            ) from None
-        yield
-
-
-@contextlib.contextmanager
-def dask_client(
-    scheduler: str | None, workers: int, echo: Callable[[str], None], *, fork: bool = True
-) -> Iterator[Any]:
+def dask_client(scheduler: str | None, workers: int, echo: Callable[[str], None]) -> Iterator[Any]:
     """A Dask client: of a new `distributed.LocalCluster` (``workers`` processes, one thread
-    each; forked with the trial path imported, `forked_workers`, unless ``fork`` is False),
-    or connected to ``scheduler``. `ClusterError` (one line) if it cannot be had."""
+    each), or connected to ``scheduler``. `ClusterError` (one line) if it cannot be had."""
     try:
-        from distributed import Client
+        from distributed import Client, LocalCluster
     except ImportError as e:  # a dependency; only a broken install lacks it
         raise ClusterError(f"dask.distributed is not installed ({e})") from None
     logging.getLogger("distributed").setLevel(logging.ERROR)
@@ -1032,14 +964,6 @@ def dask_client(
         finally:
             client.close()
         return
-    with forked_workers() if fork else contextlib.nullcontext():
-        yield from _local_client(workers)
-
-
-def _local_client(workers: int) -> Iterator[Any]:
-    """`dask_client`'s client of a new `distributed.LocalCluster` (a generator to delegate to)."""
-    from distributed import Client, LocalCluster
-
     from study.runtime.dryrun import sigint_ignored
 
     try:
@@ -1080,7 +1004,6 @@ def run_sweep(
     on_stored: Callable[[str, str], None] | None = None,
     client: Any | None = None,
     worker_writes: bool = True,
-    fork_workers: bool = True,
 ) -> SweepResult:
     """Run every cohort of ``plan`` into ``out_dir`` on Dask (module docstring).
 
@@ -1095,8 +1018,6 @@ def run_sweep(
     ``worker_writes``: workers on this machine write into the cohort
     databases themselves (`LocalWrite`); False: every worker returns its
     results and this process writes them (as for a remote worker).
-    ``fork_workers``: a new local cluster's workers are forked with the trial path
-    imported (`forked_workers`); False: each is spawned and imports it itself.
     """
     from distributed import as_completed
 
@@ -1110,7 +1031,7 @@ def run_sweep(
     with (
         contextlib.nullcontext(client)
         if client is not None
-        else dask_client(scheduler, workers, echo, fork=fork_workers)
+        else dask_client(scheduler, workers, echo)
     ) as client:
         out.mkdir(parents=True, exist_ok=True)
         (out / "sweep.toml").write_text(plan.sweep_text)

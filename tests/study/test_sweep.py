@@ -342,63 +342,6 @@ def _states(out: Path, plan: sw.SweepPlan) -> dict[tuple[str, str], int]:
     return states
 
 
-def _worker_state() -> dict[str, object]:
-    """What a worker process is like before its first task (run on each by `Client.run`)."""
-    return {
-        "parent": os.getppid(),
-        "preloaded": [m for m in sw.WORKER_PRELOAD if m in sys.modules],
-        "sigint_ignored": signal.getsignal(signal.SIGINT) == signal.SIG_IGN,
-        "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
-    }
-
-
-@pytest.mark.parametrize("fork", [True, False], ids=["forked", "spawned"])
-def test_local_workers_start_with_the_trial_path_imported_when_forked(fork: bool) -> None:
-    # `Client.run` pickles the function by reference, so a spawned worker imports this test
-    # module (and with it `study.runtime.sweep` and the scene) to run it; the simulated
-    # participant and the runner come only with the fork server's preload
-    beyond = {"study.participants.behaviour", "study.runtime.teleop", "study.runtime.session"}
-    with sw.dask_client(None, 2, print, fork=fork) as client:
-        client.wait_for_workers(2, timeout=60)
-        states = list(client.run(_worker_state).values())
-    assert len(states) == 2
-    for state in states:
-        assert state["sigint_ignored"] and state["blas_threads"] == "1", state
-        if fork:
-            # forked by the fork server, not spawned by this process
-            assert state["parent"] != os.getpid()
-            assert state["preloaded"] == list(sw.WORKER_PRELOAD), state
-        else:
-            assert state["parent"] == os.getpid()
-            assert not beyond & set(state["preloaded"]), state  # type: ignore[arg-type]
-
-
-def test_without_a_fork_server_the_local_workers_are_spawned(monkeypatch) -> None:
-    import multiprocessing
-
-    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])
-    with sw.dask_client(None, 1, print) as client:
-        client.wait_for_workers(1, timeout=60)
-        (state,) = client.run(_worker_state).values()
-    assert state["parent"] == os.getpid() and state["sigint_ignored"], state
-
-
-def test_a_fork_server_that_cannot_start_is_one_line(monkeypatch) -> None:
-    import multiprocessing.forkserver
-
-    from study.errors import ClusterError
-
-    def refuse() -> None:
-        raise OSError("[Errno 24] Too many open files")
-
-    monkeypatch.setattr(multiprocessing.forkserver, "ensure_running", refuse)
-    with pytest.raises(ClusterError) as caught, sw.dask_client(None, 1, print):
-        pass
-    assert str(caught.value) == (
-        "cannot start the fork server of the local Dask workers: [Errno 24] Too many open files"
-    )
-
-
 def test_a_result_delivered_twice_is_stored_once(tmp_path: Path) -> None:
     from study.record import database as storage
     from study.runtime.session import init_study
