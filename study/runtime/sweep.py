@@ -73,7 +73,10 @@ is due (`cohort_state`).
   its answers runs that participant again and stores only the answers.
 - **A lost worker.** Dask runs its tasks again on another worker
   (``distributed.scheduler.allowed-failures`` times; then the participant
-  is reported as failed and the others go on). A returned result is
+  is reported as failed and the others go on). Dask counts a death against
+  every task its worker was given, running or waiting, so the sweep gives
+  the cluster no more tasks than it has threads (`as_threads_free`): a
+  participant is counted only the deaths during its own trials. A returned result is
   stored only when it reaches the client, once. A worker on this machine
   that died mid-trial left that attempt running; the task run again
   stores it as aborted ("process died", as `study run` does) and runs the
@@ -98,6 +101,7 @@ Example::
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import itertools
 import json
@@ -108,10 +112,10 @@ import socket
 import tempfile
 import time
 import tomllib
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Generator, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import tomli_w
 from sqlalchemy import Engine, select
@@ -139,6 +143,10 @@ SWEEP_KEYS = ("name", "protocol", "replicates", "fixed", "grid")
 MAX_COHORTS = 10_000
 #: seconds to wait for an existing scheduler before giving up
 CONNECT_TIMEOUT_S = 10.0
+#: seconds between looks at the cluster's threads while each of them has a task
+POLL_S = 1.0
+
+_T = TypeVar("_T")
 
 #: the ``trials`` columns a worker's attempt carries to the client (the rest is the schedule's)
 ATTEMPT_COLUMNS = (
@@ -992,6 +1000,49 @@ def dask_client(scheduler: str | None, workers: int, echo: Callable[[str], None]
         cluster.close()
 
 
+def as_threads_free(
+    client: Any, items: Iterable[_T], submit: Callable[[_T], Any]
+) -> Generator[tuple[Any, _T], None, None]:
+    """``submit(item)`` for each of ``items`` in turn, never more tasks on the cluster than it
+    has threads, and yield ``(future, item)`` as each task ends (its result or its error).
+
+    Dask counts a worker's death against every task the scheduler had given that worker,
+    the one running and those waiting behind it (dask/distributed#5234); after
+    ``allowed-failures`` such deaths a task fails with ``KilledWorker``. With more tasks than
+    threads, a participant waiting behind one whose trials kill their worker failed with it.
+    With no more tasks than threads, each worker holds the task it runs (the scheduler gives
+    a task without dependencies to an idle worker), so a participant is counted only the
+    deaths during its own trials. While a dead worker's replacement starts, its task may wait
+    on a busy worker; no new task is given until the threads are back. The threads are
+    counted again after each task and at least every `POLL_S`, so a worker that joins gets
+    work without waiting for a task to end.
+
+    Closing the generator (or an error in it, Ctrl-C included) cancels the tasks it gave.
+    """
+    # written here: Dask has no option to bound a client's tasks on the cluster, and its own
+    # `distributed.scheduler.worker-saturation` queues at least one task more per thread
+    from distributed import wait
+
+    queue = collections.deque(items)
+    running: dict[Any, _T] = {}
+    try:
+        while queue or running:
+            free = max(1, sum(client.nthreads().values())) - len(running)
+            while queue and free > 0:
+                item = queue.popleft()
+                running[submit(item)] = item
+                free -= 1
+            try:
+                ended, _ = wait(list(running), timeout=POLL_S, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                continue
+            for future in ended:
+                yield future, running.pop(future)
+    except BaseException:
+        client.cancel(list(running))
+        raise
+
+
 def run_sweep(
     plan: SweepPlan,
     out_dir: str | os.PathLike[str],
@@ -1019,8 +1070,6 @@ def run_sweep(
     databases themselves (`LocalWrite`); False: every worker returns its
     results and this process writes them (as for a remote worker).
     """
-    from distributed import as_completed
-
     from study.runtime import dryrun
     from study.runtime.session import init_study
 
@@ -1084,9 +1133,10 @@ def run_sweep(
             )
             if progress is not None:
                 progress(0, total)
-            futures = {}
-            for cohort, code in pending:
-                future = client.submit(
+
+            def submit(task: tuple[CohortPlan, str]) -> Any:
+                cohort, code = task
+                return client.submit(
                     simulate_participant,
                     cohort.protocol.toml_text,
                     cohort.protocol.source_path,
@@ -1096,12 +1146,11 @@ def run_sweep(
                     key=f"sweep-{plan.base.short_hash}-{cohort.rel_dir}-{code}-{cohort.protocol.short_hash}",
                     pure=False,
                 )
-                futures[future] = (cohort, code)
+
             done = 0
             peak: float | None = None
-            try:
-                for future in as_completed(futures):
-                    cohort, code = futures[future]
+            with contextlib.closing(as_threads_free(client, pending, submit)) as ended:
+                for future, (cohort, code) in ended:
                     name = f"{cohort.rel_dir.removeprefix('cells/')} {code}"
                     try:
                         res: ParticipantResult = future.result()
@@ -1130,9 +1179,6 @@ def run_sweep(
                     )
                     if _done(states[cohort.rel_dir]):
                         _write_json(out / "manifest.json", plan.manifest(_complete(states)))
-            except BaseException:
-                client.cancel(list(futures))
-                raise
             result.worker_peak_rss_mib = peak
         finally:
             protocols = {cohort.rel_dir: cohort.protocol for _cell, cohort in plan.cohorts}

@@ -491,16 +491,22 @@ def test_a_worker_killed_mid_trial_while_writing_itself(tmp_path: Path) -> None:
     assert verify_database(str(db)).ok
 
 
+@pytest.mark.parametrize("workers", [1, 2])
 def test_a_participant_whose_worker_keeps_dying_is_reported_and_its_trials_counted(
-    tmp_path: Path,
+    tmp_path: Path, workers: int
 ) -> None:
     """S01's worker dies in every attempt at trial 3 (`dryrun_faults.dies_every_time`): after
     Dask's allowed failures its task is reported as failed; the other participants complete,
-    and the trials S01's tries wrote (1 and 2) count as stored, not lost."""
+    and the trials S01's tries wrote (1 and 2) count as stored, not lost.
+
+    Dask counts a death against every task the dead worker held. With all four tasks given
+    at once, the participant waiting behind S01 on its worker was reported failed with it
+    (two runs in three with one worker; once in CI with two): `as_threads_free` gives a
+    worker only the task it runs."""
     text = ONE_COHORT
     plan = sw.load_sweep(write(tmp_path, text))
     out = tmp_path / "out"
-    result = sw.run_sweep(plan, out, workers=2, runner_factory=dryrun_faults.dies_every_time)
+    result = sw.run_sweep(plan, out, workers=workers, runner_factory=dryrun_faults.dies_every_time)
     assert list(result.errors) == ["c00/r00 S01"] and not result.complete
     db = out / plan.cells[0].cohorts[0].rel_dir / "study.db"
     with sqlite3.connect(db) as conn:
@@ -517,6 +523,53 @@ def test_a_participant_whose_worker_keeps_dying_is_reported_and_its_trials_count
     assert result.trials_stored == result.written_by_workers == sum(done.values())
     assert left_running <= 1  # the last try's attempt, stored as aborted on resume
     assert result.cohorts[0].done == 3
+
+
+def test_tasks_are_given_only_to_free_threads_and_to_a_worker_that_joins(tmp_path: Path) -> None:
+    """`as_threads_free` on a real local cluster of one worker, which a second joins once the
+    first task is given: the second task waits for the second worker's thread (not behind
+    the first task), starts while the first still runs, and the third waits for a thread
+    to be free again."""
+    from distributed import Client, LocalCluster, get_worker
+
+    def task(seconds: float) -> tuple[str, float, float]:
+        start = time.time()
+        time.sleep(seconds)
+        return get_worker().address, start, time.time()
+
+    with (
+        LocalCluster(
+            n_workers=1,
+            threads_per_worker=1,
+            host="127.0.0.1",
+            dashboard_address="127.0.0.1:0",
+            silence_logs=50,
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        given: list[tuple[str, int, int]] = []  # (item, threads, tasks on the cluster)
+        ended: list[str] = []
+
+        def submit(item: tuple[str, float]) -> object:
+            name, seconds = item
+            threads = sum(client.nthreads().values())
+            given.append((name, threads, len(given) - len(ended)))
+            future = client.submit(task, seconds, key=f"as-threads-free-{name}", pure=False)
+            if name == "a":
+                cluster.scale(2)  # does not wait for the worker
+            return future
+
+        results = {}
+        items = [("a", 8.0), ("b", 0.5), ("c", 0.5)]
+        for future, (name, _s) in sw.as_threads_free(client, items, submit):
+            results[name] = future.result()
+            ended.append(name)
+    assert [g[0] for g in given] == ["a", "b", "c"]
+    assert all(on_cluster < threads for _n, threads, on_cluster in given)
+    assert given[1][1] == 2  # b was given once the second worker was there
+    (wa, _sa, ea), (wb, sb, _eb) = results["a"], results["b"]
+    assert wb != wa and sb < ea  # b ran beside a, on the worker that joined
+    assert ended[0] == "b"
 
 
 # --------------------------------------------------------------------------- real trials
