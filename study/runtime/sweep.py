@@ -1017,7 +1017,9 @@ def as_threads_free(
     counted again after each task and at least every `POLL_S`, so a worker that joins gets
     work without waiting for a task to end.
 
-    Closing the generator (or an error in it, Ctrl-C included) cancels the tasks it gave.
+    The threads a task held get their next task before ``(future, item)`` is yielded, so they
+    do not wait while the caller handles its result. Closing the generator (or an error in
+    it, Ctrl-C included) cancels the tasks it gave.
     """
     # written here: Dask has no option to bound a client's tasks on the cluster, and its own
     # `distributed.scheduler.worker-saturation` queues at least one task more per thread
@@ -1025,19 +1027,27 @@ def as_threads_free(
 
     queue = collections.deque(items)
     running: dict[Any, _T] = {}
+
+    def give() -> None:
+        free = max(1, sum(client.nthreads().values())) - len(running)
+        while queue and free > 0:
+            item = queue.popleft()
+            running[submit(item)] = item
+            free -= 1
+
     try:
-        while queue or running:
-            free = max(1, sum(client.nthreads().values())) - len(running)
-            while queue and free > 0:
-                item = queue.popleft()
-                running[submit(item)] = item
-                free -= 1
+        give()
+        while running:
             try:
                 ended, _ = wait(list(running), timeout=POLL_S, return_when="FIRST_COMPLETED")
             except TimeoutError:
+                give()
                 continue
-            for future in ended:
-                yield future, running.pop(future)
+            finished = [(future, running.pop(future)) for future in ended]
+            # the threads these tasks held get their next task before the caller handles
+            # the results (a worker elsewhere returns them, and this process stores them)
+            give()
+            yield from finished
     except BaseException:
         client.cancel(list(running))
         raise

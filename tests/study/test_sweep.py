@@ -529,7 +529,7 @@ def test_tasks_are_given_only_to_free_threads_and_to_a_worker_that_joins(tmp_pat
     """`as_threads_free` on a real local cluster of one worker, which a second joins once the
     first task is given: the second task waits for the second worker's thread (not behind
     the first task), starts while the first still runs, and the third waits for a thread
-    to be free again."""
+    to be free again, and is given before the second's result is handed out."""
     from distributed import Client, LocalCluster, get_worker
 
     def task(seconds: float) -> tuple[str, float, float]:
@@ -548,13 +548,18 @@ def test_tasks_are_given_only_to_free_threads_and_to_a_worker_that_joins(tmp_pat
         Client(cluster) as client,
     ):
         given: list[tuple[str, int, int]] = []  # (item, threads, tasks on the cluster)
+        futures: list = []
         ended: list[str] = []
+        given_at: dict[str, float] = {}
+        handed_out_at: dict[str, float] = {}
 
         def submit(item: tuple[str, float]) -> object:
             name, seconds = item
             threads = sum(client.nthreads().values())
-            given.append((name, threads, len(given) - len(ended)))
+            given.append((name, threads, sum(not f.done() for f in futures)))
+            given_at[name] = time.monotonic()
             future = client.submit(task, seconds, key=f"as-threads-free-{name}", pure=False)
+            futures.append(future)
             if name == "a":
                 cluster.scale(2)  # does not wait for the worker
             return future
@@ -562,6 +567,7 @@ def test_tasks_are_given_only_to_free_threads_and_to_a_worker_that_joins(tmp_pat
         results = {}
         items = [("a", 8.0), ("b", 0.5), ("c", 0.5)]
         for future, (name, _s) in sw.as_threads_free(client, items, submit):
+            handed_out_at[name] = time.monotonic()
             results[name] = future.result()
             ended.append(name)
     assert [g[0] for g in given] == ["a", "b", "c"]
@@ -570,6 +576,7 @@ def test_tasks_are_given_only_to_free_threads_and_to_a_worker_that_joins(tmp_pat
     (wa, _sa, ea), (wb, sb, _eb) = results["a"], results["b"]
     assert wb != wa and sb < ea  # b ran beside a, on the worker that joined
     assert ended[0] == "b"
+    assert given_at["c"] <= handed_out_at["b"]  # b's thread did not wait for b's handling
 
 
 # --------------------------------------------------------------------------- real trials
