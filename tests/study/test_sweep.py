@@ -290,7 +290,7 @@ def test_scripted_sweep_stores_every_trial_once_and_resumes(
     assert [c["id"] for c in manifest["cells"]] == ["c00", "c01"]
     assert not all(co["complete"] for c in manifest["cells"] for co in c["cohorts"])
     first = {rel for rel, _ in stored}
-    not_done = sum(n > 0 for n in _states(out, plan).values())
+    not_done = _not_done(out, plan)
     result = sw.run_sweep(
         plan, out, workers=2, runner_factory=dryrun_faults.scripted, worker_writes=worker_writes
     )
@@ -327,19 +327,18 @@ def test_scripted_sweep_stores_every_trial_once_and_resumes(
     assert again.tasks == 0 and again.trials_stored == 0 and again.complete
 
 
-def _states(out: Path, plan: sw.SweepPlan) -> dict[tuple[str, str], int]:
-    """`sw.cohort_state` of every cohort of ``plan`` in ``out``, by (cohort, participant)."""
+def _not_done(out: Path, plan: sw.SweepPlan) -> int:
+    """How many participants of ``plan``'s cohorts in ``out`` are not done (`sw.cohort_state`)."""
     from study.record import database as storage
 
-    states = {}
+    n = 0
     for _cell, cohort in plan.cohorts:
         engine = storage.open_engine(str(out / cohort.rel_dir / "study.db"))
         try:
-            state = sw.cohort_state(engine, cohort.protocol)
+            n += sum(left > 0 for left in sw.cohort_state(engine, cohort.protocol).values())
         finally:
             engine.dispose()
-        states.update({(cohort.rel_dir, code): n for code, n in state.items()})
-    return states
+    return n
 
 
 def test_a_result_delivered_twice_is_stored_once(tmp_path: Path) -> None:
@@ -501,7 +500,7 @@ def test_a_participant_whose_worker_keeps_dying_is_reported_and_its_trials_count
 
     Dask counts a death against every task the dead worker held. With all four tasks given
     at once, the participant waiting behind S01 on its worker was reported failed with it
-    (two runs in three with one worker; once in CI with two): `as_threads_free` gives a
+    (3 runs in 8 with one worker; once in CI with two): `as_threads_free` gives a
     worker only the task it runs."""
     text = ONE_COHORT
     plan = sw.load_sweep(write(tmp_path, text))
@@ -525,7 +524,7 @@ def test_a_participant_whose_worker_keeps_dying_is_reported_and_its_trials_count
     assert result.cohorts[0].done == 3
 
 
-def test_tasks_are_given_only_to_free_threads_and_to_a_worker_that_joins(tmp_path: Path) -> None:
+def test_tasks_are_given_only_to_free_threads_and_to_a_worker_that_joins() -> None:
     """`as_threads_free` on a real local cluster of one worker, which a second joins once the
     first task is given: the second task waits for the second worker's thread (not behind
     the first task), starts while the first still runs, and the third waits for a thread
